@@ -1,0 +1,1 @@
+"""The stereo-dic command line."""

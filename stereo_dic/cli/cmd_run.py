@@ -1,0 +1,15 @@
+"""`stereo-dic run`: placeholder until issue 8 lands."""
+from __future__ import annotations
+
+import argparse
+
+from stereo_dic.errors import StereoDicError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--params", help="ROS params-file (YAML)")
+    parser.add_argument("--processes", action="store_true", help="one process per node")
+
+
+def run(args: argparse.Namespace) -> int:
+    raise StereoDicError("not implemented yet (issue 8)")

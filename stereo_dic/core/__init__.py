@@ -1,0 +1,1 @@
+"""ROS-free core: plain functions and small classes on numpy arrays. Never imports rclpy."""

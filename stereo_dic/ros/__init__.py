@@ -1,0 +1,1 @@
+"""ROS plumbing: message <-> numpy conversions, QoS, time sync, bag I/O."""

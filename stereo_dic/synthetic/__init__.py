@@ -1,0 +1,1 @@
+"""The virtual test rig: speckle, deformation, stereo rendering, rig faults, scenarios."""
