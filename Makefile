@@ -26,7 +26,7 @@ $(STAMP): requirements.txt requirements-dev.txt setup.py
 # pytest exits 5 when it collected nothing: that is a failure of the suite's set-up, not a pass,
 # so it is reported as such.
 test: $(STAMP)
-	$(PY) -m ruff check stereo_dic test benchmarks launch setup.py
+	$(PY) -m ruff check .
 	$(PY) -m pytest -q -m "not slow" test; rc=$$?; \
 	  if [ $$rc -eq 5 ]; then echo "pytest collected no test: the suite is broken"; fi; exit $$rc
 
@@ -34,7 +34,7 @@ test-all: $(STAMP)
 	$(PY) -m pytest -q test
 
 lint: $(STAMP)
-	$(PY) -m ruff check stereo_dic test benchmarks launch setup.py
+	$(PY) -m ruff check .
 
 demo: $(STAMP)
 	$(PY) -m stereo_dic.cli.main demo --out $(OUT)

@@ -1,20 +1,99 @@
-"""`stereo-dic calibrate`: placeholder until issue 5 lands."""
+"""`stereo-dic calibrate BAG`: calibrate the stereo pair from a bag of target views.
+
+Runs the same ``Calibrator`` as the calibration node over every synchronised pair of the bag,
+prints one line per pair (kept or why not) and the coverage, then writes DIR/left.yaml,
+DIR/right.yaml and DIR/report.json. A target never found, or found in too few views, ends with
+a CalibrationError (one line, non-zero exit) and writes nothing.
+"""
 from __future__ import annotations
 
 import argparse
+import sys
 
-from stereo_dic.errors import StereoDicError
+from stereo_dic.core.camera import DISTORTION_MODELS
+from stereo_dic.core.targets import TARGET_KINDS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bag", help="input bag with target views (rosbag2: .db3 or .mcap)")
-    parser.add_argument("--target", choices=["chessboard", "charuco", "circles"], required=True)
-    parser.add_argument("--rows", type=int, required=True)
-    parser.add_argument("--cols", type=int, required=True)
+    parser.add_argument("--target", choices=list(TARGET_KINDS), required=True,
+                        help="chessboard, charuco, circles (symmetric grid) or acircles "
+                             "(asymmetric grid)")
+    parser.add_argument("--rows", type=int, required=True,
+                        help="inner corners (chessboard), squares (charuco), circles (grids)")
+    parser.add_argument("--cols", type=int, required=True, help="as --rows, along a row")
     parser.add_argument("--square", type=float, required=True, help="spacing in metres")
     parser.add_argument("--marker", type=float, help="ArUco marker side in metres (charuco)")
+    parser.add_argument("--diameter", type=float,
+                        help="circle diameter in metres (circle grids): models the perspective "
+                             "shift of the circle centroids")
+    parser.add_argument("--dictionary", default="DICT_5X5_100",
+                        help="ArUco dictionary of a charuco board (default DICT_5X5_100)")
     parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--distortion-model", choices=sorted(DISTORTION_MODELS),
+                        default="plumb_bob")
+    parser.add_argument("--left-topic", default=None, help="default /stereo/left/image_raw")
+    parser.add_argument("--right-topic", default=None, help="default /stereo/right/image_raw")
+    parser.add_argument("--min-views", type=int, default=8,
+                        help="fewest good views to calibrate (default 8)")
+    parser.add_argument("--min-coverage-distance", type=float, default=0.05,
+                        help="a view is kept only if its (x, y, size, skew) differs by this "
+                             "much (L1) from every kept view; 0 keeps all (default 0.05: drops "
+                             "repeated frames of a still target)")
+    parser.add_argument("--slop", type=float, default=0.0,
+                        help="largest left/right stamp difference of a pair, seconds")
+    parser.add_argument("--quiet", action="store_true", help="print only the summary")
 
 
 def run(args: argparse.Namespace) -> int:
-    raise StereoDicError("not implemented yet (issue 5)")
+    # Imported here so `stereo-dic --help` stays fast.
+    from stereo_dic.core.calibration import Calibrator
+    from stereo_dic.core.targets import TargetSpec
+    from stereo_dic.ros import bag as bag_io
+    from stereo_dic.ros import topics
+    from stereo_dic.ros.image import image_to_gray
+
+    target = TargetSpec(args.target, args.rows, args.cols, args.square, args.marker,
+                        args.dictionary, args.diameter)
+    calibrator = Calibrator(target, distortion_model=args.distortion_model,
+                            min_views=args.min_views,
+                            min_coverage_distance=args.min_coverage_distance)
+    pairs = bag_io.iter_stereo_pairs(args.bag, left_topic=args.left_topic or topics.LEFT_IMAGE,
+                                     right_topic=args.right_topic or topics.RIGHT_IMAGE,
+                                     slop_s=args.slop)
+    for stamp_ns, left_msg, right_msg in pairs:
+        result = calibrator.add_view(image_to_gray(left_msg), image_to_gray(right_msg),
+                                     label=f"stamp {stamp_ns}")
+        if not args.quiet:
+            _print_view(result)
+    cov = calibrator.coverage()
+    print(f"coverage: x {cov.x:.0%} y {cov.y:.0%} size {cov.size:.0%} skew {cov.skew:.0%}, "
+          f"{cov.views} views kept", file=sys.stderr)
+    print("calibrating (per-camera intrinsics, stereo, bundle adjustment)...", file=sys.stderr)
+    calibration = calibrator.calibrate()
+    calibration.save(args.out)
+    _print_summary(calibration.report, args.out)
+    return 0
+
+
+def _print_view(result) -> None:
+    c = result.coverage
+    mark = "+" if result.accepted else "-"
+    print(f"{mark} {result.label}: {result.reason}  [x {c.x:.0%} y {c.y:.0%} "
+          f"size {c.size:.0%} skew {c.skew:.0%}]", file=sys.stderr)
+
+
+def _print_summary(report: dict, out: str) -> None:
+    rms = report["rms_px"]
+    epi = report["epipolar_error_px"]
+    print(f"views used {len(report['views_used'])}, rejected {len(report['views_rejected'])}")
+    for r in report["views_rejected"]:
+        if not r["reason"].startswith(("adds no coverage", "target not found")):
+            print(f"  rejected {r['view']}: {r['reason']}")
+    print(f"rms reprojection error: left {rms['left']:.4f} px, right {rms['right']:.4f} px, "
+          f"stereo {rms['stereo']:.4f} px (OpenCV with fixed intrinsics: "
+          f"{report['opencv_rms_px']['stereo_fixed_intrinsics']:.4g} px)")
+    print(f"epipolar error rms {epi['rms']:.4f} px, max {epi['max']:.4f} px")
+    print(f"baseline {report['baseline_m']:.6f} m, angle between the cameras "
+          f"{report['angle_deg']:.3f} deg")
+    print(f"wrote {out}/left.yaml, {out}/right.yaml, {out}/report.json")

@@ -1,16 +1,128 @@
-"""`stereo-dic play`: placeholder until issue 8 lands."""
+"""`stereo-dic play BAG`: publish a bag's topics live with their original timing.
+
+Messages go out as the bag stores them (CDR bytes, no re-encoding) on rclpy publishers:
+reliable for data, transient local for camera_info (so nodes started later still get it).
+``--rate`` scales time, ``--loop`` repeats with stamps shifted past the previous pass (the
+nodes refuse stamps that go back in time).
+"""
 from __future__ import annotations
 
 import argparse
-
-from stereo_dic.errors import StereoDicError
+import time
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bag")
-    parser.add_argument("--rate", type=float, default=1.0)
-    parser.add_argument("--loop", action="store_true")
+    parser.add_argument("--rate", type=float, default=1.0, help="playback speed factor")
+    parser.add_argument("--loop", action="store_true", help="play again and again")
+    parser.add_argument("--topics", nargs="*", help="only these topics (default: all)")
+    parser.add_argument("--namespace", default=None,
+                        help="publish the bag's /stereo/... topics under this namespace "
+                        "instead (e.g. /rig2)")
+    parser.add_argument("--wait-subscribers", type=int, default=0, metavar="N",
+                        help="wait (up to --wait-timeout s) until every image topic has N "
+                        "subscribers before playing")
+    parser.add_argument("--wait-timeout", type=float, default=60.0)
+    parser.add_argument("--start-delay", type=float, default=1.0,
+                        help="seconds between finding the subscribers and the first message "
+                        "(both sides of a DDS match need a moment; images are not latched)")
 
 
 def run(args: argparse.Namespace) -> int:
-    raise StereoDicError("not implemented yet (issue 8)")
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    from stereo_dic.errors import InputError
+    from stereo_dic.ros.bag import bag_topics
+
+    if not args.rate > 0:
+        raise InputError("--rate must be positive")
+    present = bag_topics(args.bag)
+    names = args.topics or sorted(present)
+    missing = [t for t in names if t not in present]
+    if missing:
+        raise InputError(f"bag {args.bag} has no topic {', '.join(missing)}")
+    rclpy.init(args=[])
+    node = rclpy.create_node("stereo_dic_player")
+    try:
+        pubs = _publishers(node, {t: present[t][0] for t in names}, args.namespace)
+        _wait_for_subscribers(node, pubs, args.wait_subscribers, args.wait_timeout)
+        time.sleep(args.start_delay)
+        count, passes = 0, 0
+        span, gap = _span_ns(args.bag) if args.loop else (0, 0)
+        while True:
+            count += _play_once(args.bag, pubs, args.rate, passes * span)
+            passes += 1
+            if not args.loop:
+                break
+            time.sleep(gap / 1e9 / args.rate)  # the pause between passes: one message step
+        print(f"published {count} messages from {args.bag}")
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def _publishers(node, types: dict[str, str], namespace: str | None) -> dict:
+    from stereo_dic.nodes.common import LATCHED_QOS, NAMESPACE, RESULT_QOS
+    from stereo_dic.ros.bag import message_class
+
+    def renamed(topic: str) -> str:
+        if namespace and topic.startswith(NAMESPACE + "/"):
+            return namespace.rstrip("/") + topic[len(NAMESPACE):]
+        return topic
+
+    return {t: node.create_publisher(message_class(mt), renamed(t),
+                                     LATCHED_QOS if t.endswith("camera_info") else RESULT_QOS)
+            for t, mt in types.items()}
+
+
+def _wait_for_subscribers(node, pubs: dict, n: int, timeout: float) -> None:
+    if n <= 0:
+        return
+    from stereo_dic.errors import StereoDicError
+    images = [p for t, p in pubs.items() if t.endswith("image_raw")]
+    deadline = time.monotonic() + timeout
+    while any(p.get_subscription_count() < n for p in images):
+        if time.monotonic() > deadline:
+            raise StereoDicError(f"fewer than {n} subscribers on the image topics after "
+                                 f"{timeout:.0f} s; are the nodes running in this ROS domain?")
+        time.sleep(0.05)
+
+
+def _play_once(bag, pubs: dict, rate: float, shift_ns: int) -> int:
+    from stereo_dic.ros.bag import raw_to_message, read_raw
+
+    t_wall0 = time.monotonic()
+    t_bag0 = None
+    count = 0
+    for topic, msgtype, stamp, raw in read_raw(bag, list(pubs)):
+        if t_bag0 is None:
+            t_bag0 = stamp
+        delay = (stamp - t_bag0) / 1e9 / rate - (time.monotonic() - t_wall0)
+        if delay > 0:
+            time.sleep(delay)
+        msg = raw_to_message(raw, msgtype) if shift_ns else None
+        if msg is not None and hasattr(msg, "header"):
+            _shift(msg.header, shift_ns)
+            pubs[topic].publish(msg)
+        else:
+            pubs[topic].publish(bytes(raw))
+        count += 1
+    return count
+
+
+def _span_ns(bag) -> tuple[int, int]:
+    """Stamp shift from one pass to the next (the bag's duration plus one frame step), and
+    that step."""
+    from stereo_dic.ros.bag import read_raw
+    stamps = sorted({s for _, _, s, _ in read_raw(bag)})
+    step = max((stamps[-1] - stamps[0]) // max(len(stamps) - 1, 1), 1_000_000)
+    return stamps[-1] - stamps[0] + step, step
+
+
+def _shift(header, shift_ns: int) -> None:
+    from stereo_dic.ros.image import ns_to_stamp, stamp_to_ns
+    header.stamp = ns_to_stamp(stamp_to_ns(header.stamp) + shift_ns)

@@ -1,15 +1,37 @@
-"""`stereo-dic run`: placeholder until issue 8 lands."""
+"""`stereo-dic run`: the whole node graph for live cameras, without the launch package.
+
+Composed (default): every node in this process on one executor. ``--processes``: one process
+per node (``python -m stereo_dic.nodes.<node>``), as the launch file does.
+"""
 from __future__ import annotations
 
 import argparse
-
-from stereo_dic.errors import StereoDicError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--params", help="ROS params-file (YAML)")
     parser.add_argument("--processes", action="store_true", help="one process per node")
+    parser.add_argument("--tiles", type=int, default=1, help="tracker instances per camera")
+    parser.add_argument("--calibration", help="folder with left.yaml and right.yaml "
+                        "(default: the camera_info topics)")
+    parser.add_argument("--with-calibration-node", action="store_true",
+                        help="also start calibration_node (views, ~/calibrate, camera_info)")
+    parser.add_argument("--mono", action="store_true", help="2D DIC: left camera only")
+    parser.add_argument("--namespace", default="/stereo")
 
 
 def run(args: argparse.Namespace) -> int:
-    raise StereoDicError("not implemented yet (issue 8)")
+    from stereo_dic.errors import InputError
+    from stereo_dic.nodes import graph
+    from stereo_dic.nodes.parameters import load_params_file
+
+    if args.tiles < 1:
+        raise InputError("--tiles must be at least 1")
+    load_params_file(args.params)  # fail early, with one line, on a bad params file
+    specs = (graph.mono_graph(tiles=args.tiles) if args.mono else
+             graph.stereo_graph(tiles=args.tiles, calibration_dir=args.calibration,
+                                with_calibration_node=args.with_calibration_node))
+    if args.processes:
+        return graph.run_processes(specs, params_file=args.params, namespace=args.namespace)
+    graph.run_composed(specs, params_file=args.params, namespace=args.namespace)
+    return 0

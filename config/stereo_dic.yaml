@@ -1,0 +1,258 @@
+# stereo_dic parameters, every knob at its default (ROS 2 params-file format).
+# Generated from stereo_dic/nodes/*_node.py by `python -m stereo_dic.nodes.parameters`.
+
+/stereo/left_tracker:
+  ros__parameters:
+    # which camera this tracker follows (one of: left, right) [read-only: a change needs a new reference, set it at start]
+    camera: left
+    # this instance's band of grid rows (0-based) [read-only: a change needs a new reference, set it at start]
+    tile_index: 0
+    # number of tracker instances sharing this camera's grid [read-only: a change needs a new reference, set it at start]
+    tile_count: 1
+    # frame_id of the output clouds (default: the image's)
+    frame_id: ''
+    # largest stamp difference (s) between the seeds and the right reference image
+    sync_slop: 0.0
+    # left camera: region of interest x0, y0, x1, y1 (px, inclusive); all zero = the whole image [read-only: a change needs a new reference, set it at start]
+    roi: [0.0, 0.0, 0.0, 0.0]
+    # folder that keeps this node's reference state across restarts (empty: not kept) [read-only: a change needs a new reference, set it at start]
+    state_dir: ''
+    # take up the reference saved in state_dir instead of taking a new one (refused if it belongs to other settings) [read-only: a change needs a new reference, set it at start]
+    resume: false
+    # field that colours the points in <camera>/dic/overlay (one of: u, v, zncc)
+    overlay.field: zncc
+    # largest rate of <camera>/dic/overlay (per second; offline per second of the image stamps); 0 = off
+    overlay.rate_hz: 2.0
+    # OpenCV colour map of <camera>/dic/overlay (turbo, viridis, jet, ...: cv2.COLORMAP_* in lower case)
+    overlay.colormap: turbo
+    # colour range of <camera>/dic/overlay in the unit shown (px, mm, %, -); both zero: the 1st..99th percentile of each frame
+    overlay.range: [0.0, 0.0]
+    # subset side (px, odd) [read-only: a change needs a new reference, set it at start]
+    tracker.subset_size: 21
+    # grid spacing of the points of interest (px) [read-only: a change needs a new reference, set it at start]
+    tracker.step: 10
+    # subset shape function (one of: affine, quadratic) [read-only: a change needs a new reference, set it at start]
+    tracker.shape_function: affine
+    # sub-pixel interpolation (one of: bspline, keys, bilinear) [read-only: a change needs a new reference, set it at start]
+    tracker.interpolation: bspline
+    # subset solver (one of: icgn, lm) [read-only: a change needs a new reference, set it at start]
+    tracker.solver: icgn
+    # IC-GN iterations per point and frame [read-only: a change needs a new reference, set it at start]
+    tracker.max_iterations: 30
+    # largest warp update at convergence (px) [read-only: a change needs a new reference, set it at start]
+    tracker.convergence_tol: 0.001
+    # points below this ZNCC are invalid [read-only: a change needs a new reference, set it at start]
+    tracker.zncc_min: 0.85
+    # TrackerSettings.seeds_per_region [read-only: a change needs a new reference, set it at start]
+    tracker.seeds_per_region: 3
+    # TrackerSettings.seed_regions [read-only: a change needs a new reference, set it at start]
+    tracker.seed_regions: 0
+    # seed search radius around the prediction (px) [read-only: a change needs a new reference, set it at start]
+    tracker.seed_search_radius: 48
+    # ZNCC a seed must reach [read-only: a change needs a new reference, set it at start]
+    tracker.seed_zncc_min: 0.9
+    # TrackerSettings.min_texture [read-only: a change needs a new reference, set it at start]
+    tracker.min_texture: 4.0
+    # re-seed when fewer of last frame's good points stay good [read-only: a change needs a new reference, set it at start]
+    tracker.reseed_fraction: 0.5
+    # move the reference to the current image (one of: never, zncc, every_n) [read-only: a change needs a new reference, set it at start]
+    tracker.reference_update: never
+    # TrackerSettings.reference_update_zncc [read-only: a change needs a new reference, set it at start]
+    tracker.reference_update_zncc: 0.95
+    # TrackerSettings.reference_update_valid [read-only: a change needs a new reference, set it at start]
+    tracker.reference_update_valid: 0.9
+    # TrackerSettings.reference_update_every [read-only: a change needs a new reference, set it at start]
+    tracker.reference_update_every: 10
+    # TrackerSettings.outlier_filter [read-only: a change needs a new reference, set it at start]
+    tracker.outlier_filter: true
+    # neighbour median test threshold (MADs) [read-only: a change needs a new reference, set it at start]
+    tracker.outlier_threshold: 3.0
+    # TrackerSettings.outlier_epsilon [read-only: a change needs a new reference, set it at start]
+    tracker.outlier_epsilon: 0.05
+    # TrackerSettings.velocity_prediction [read-only: a change needs a new reference, set it at start]
+    tracker.velocity_prediction: false
+    # TrackerSettings.pilot_prediction [read-only: a change needs a new reference, set it at start]
+    tracker.pilot_prediction: true
+    # TrackerSettings.smoothing_sigma [read-only: a change needs a new reference, set it at start]
+    tracker.smoothing_sigma: 0.0
+    # TrackerSettings.target_margin [read-only: a change needs a new reference, set it at start]
+    tracker.target_margin: 16
+
+/stereo/right_tracker:
+  ros__parameters:
+    # which camera this tracker follows (one of: left, right) [read-only: a change needs a new reference, set it at start]
+    camera: right
+    # this instance's band of grid rows (0-based) [read-only: a change needs a new reference, set it at start]
+    tile_index: 0
+    # number of tracker instances sharing this camera's grid [read-only: a change needs a new reference, set it at start]
+    tile_count: 1
+    # frame_id of the output clouds (default: the image's)
+    frame_id: ''
+    # largest stamp difference (s) between the seeds and the right reference image
+    sync_slop: 0.0
+    # left camera: region of interest x0, y0, x1, y1 (px, inclusive); all zero = the whole image [read-only: a change needs a new reference, set it at start]
+    roi: [0.0, 0.0, 0.0, 0.0]
+    # folder that keeps this node's reference state across restarts (empty: not kept) [read-only: a change needs a new reference, set it at start]
+    state_dir: ''
+    # take up the reference saved in state_dir instead of taking a new one (refused if it belongs to other settings) [read-only: a change needs a new reference, set it at start]
+    resume: false
+    # field that colours the points in <camera>/dic/overlay (one of: u, v, zncc)
+    overlay.field: zncc
+    # largest rate of <camera>/dic/overlay (per second; offline per second of the image stamps); 0 = off
+    overlay.rate_hz: 2.0
+    # OpenCV colour map of <camera>/dic/overlay (turbo, viridis, jet, ...: cv2.COLORMAP_* in lower case)
+    overlay.colormap: turbo
+    # colour range of <camera>/dic/overlay in the unit shown (px, mm, %, -); both zero: the 1st..99th percentile of each frame
+    overlay.range: [0.0, 0.0]
+    # subset side (px, odd) [read-only: a change needs a new reference, set it at start]
+    tracker.subset_size: 21
+    # grid spacing of the points of interest (px) [read-only: a change needs a new reference, set it at start]
+    tracker.step: 10
+    # subset shape function (one of: affine, quadratic) [read-only: a change needs a new reference, set it at start]
+    tracker.shape_function: affine
+    # sub-pixel interpolation (one of: bspline, keys, bilinear) [read-only: a change needs a new reference, set it at start]
+    tracker.interpolation: bspline
+    # subset solver (one of: icgn, lm) [read-only: a change needs a new reference, set it at start]
+    tracker.solver: icgn
+    # IC-GN iterations per point and frame [read-only: a change needs a new reference, set it at start]
+    tracker.max_iterations: 30
+    # largest warp update at convergence (px) [read-only: a change needs a new reference, set it at start]
+    tracker.convergence_tol: 0.001
+    # points below this ZNCC are invalid [read-only: a change needs a new reference, set it at start]
+    tracker.zncc_min: 0.85
+    # TrackerSettings.seeds_per_region [read-only: a change needs a new reference, set it at start]
+    tracker.seeds_per_region: 3
+    # TrackerSettings.seed_regions [read-only: a change needs a new reference, set it at start]
+    tracker.seed_regions: 0
+    # seed search radius around the prediction (px) [read-only: a change needs a new reference, set it at start]
+    tracker.seed_search_radius: 48
+    # ZNCC a seed must reach [read-only: a change needs a new reference, set it at start]
+    tracker.seed_zncc_min: 0.9
+    # TrackerSettings.min_texture [read-only: a change needs a new reference, set it at start]
+    tracker.min_texture: 4.0
+    # re-seed when fewer of last frame's good points stay good [read-only: a change needs a new reference, set it at start]
+    tracker.reseed_fraction: 0.5
+    # move the reference to the current image (one of: never, zncc, every_n) [read-only: a change needs a new reference, set it at start]
+    tracker.reference_update: never
+    # TrackerSettings.reference_update_zncc [read-only: a change needs a new reference, set it at start]
+    tracker.reference_update_zncc: 0.95
+    # TrackerSettings.reference_update_valid [read-only: a change needs a new reference, set it at start]
+    tracker.reference_update_valid: 0.9
+    # TrackerSettings.reference_update_every [read-only: a change needs a new reference, set it at start]
+    tracker.reference_update_every: 10
+    # TrackerSettings.outlier_filter [read-only: a change needs a new reference, set it at start]
+    tracker.outlier_filter: true
+    # neighbour median test threshold (MADs) [read-only: a change needs a new reference, set it at start]
+    tracker.outlier_threshold: 3.0
+    # TrackerSettings.outlier_epsilon [read-only: a change needs a new reference, set it at start]
+    tracker.outlier_epsilon: 0.05
+    # TrackerSettings.velocity_prediction [read-only: a change needs a new reference, set it at start]
+    tracker.velocity_prediction: false
+    # TrackerSettings.pilot_prediction [read-only: a change needs a new reference, set it at start]
+    tracker.pilot_prediction: true
+    # TrackerSettings.smoothing_sigma [read-only: a change needs a new reference, set it at start]
+    tracker.smoothing_sigma: 0.0
+    # TrackerSettings.target_margin [read-only: a change needs a new reference, set it at start]
+    tracker.target_margin: 16
+
+/stereo/stereo_node:
+  ros__parameters:
+    # frame of dic/points (one of: specimen, left_camera_optical_frame)
+    output_frame: specimen
+    # folder with left.yaml and right.yaml; empty: use the camera_info topics [read-only: a change needs a new reference, set it at start]
+    calibration_dir: ''
+    # tracker instances per camera whose tiles are merged [read-only: a change needs a new reference, set it at start]
+    tile_count: 1
+    # largest stamp difference (s) of a left/right pair [read-only: a change needs a new reference, set it at start]
+    sync_slop: 0.0
+    # folder that keeps this node's reference state across restarts (empty: not kept) [read-only: a change needs a new reference, set it at start]
+    state_dir: ''
+    # take up the reference saved in state_dir instead of taking a new one (refused if it belongs to other settings) [read-only: a change needs a new reference, set it at start]
+    resume: false
+    # pairs whose rays miss by more than this (px) are invalid
+    max_reprojection_px: 2.0
+    # compute image sharpness and brightness (for the defocus and lighting warnings) every n-th pair, reusing them in between (about 50 ms per 1 Mpx pair); 0 = never
+    image_statistics_every: 5
+    # rig-health threshold epipolar_threshold_px
+    health.epipolar_threshold_px: 0.01
+    # rig-health threshold sharpness_drop
+    health.sharpness_drop: 0.05
+    # rig-health threshold brightness_change
+    health.brightness_change: 0.08
+    # rig-health threshold gradient_change
+    health.gradient_change: 0.12
+    # rig-health threshold tile_change
+    health.tile_change: 0.15
+    # rig-health threshold zncc_drop
+    health.zncc_drop: 0.02
+    # rig-health threshold min_valid_fraction
+    health.min_valid_fraction: 0.9
+    # rig-health threshold min_mean_zncc
+    health.min_mean_zncc: 0.8
+    # rig-health threshold jump_px
+    health.jump_px: 0.5
+    # rig-health threshold jump_ratio
+    health.jump_ratio: 0.1
+    # stereo matching subset side (px, odd) [read-only: a change needs a new reference, set it at start]
+    matching.subset_size: 21
+    # stereo matching shape function (the views differ by perspective) (one of: affine, quadratic) [read-only: a change needs a new reference, set it at start]
+    matching.shape_function: quadratic
+    # matches below this ZNCC are invalid [read-only: a change needs a new reference, set it at start]
+    matching.zncc_min: 0.85
+    # matches farther from their epipolar line are invalid (px) [read-only: a change needs a new reference, set it at start]
+    matching.max_epipolar_px: 0.5
+    # field that colours the points in left/dic/overlay3d (one of: dx, dy, dz, zncc, e1, e2, von_mises, exx, eyy, exy)
+    overlay.field: dz
+    # largest rate of left/dic/overlay3d (per second; offline per second of the image stamps); 0 = off
+    overlay.rate_hz: 2.0
+    # OpenCV colour map of left/dic/overlay3d (turbo, viridis, jet, ...: cv2.COLORMAP_* in lower case)
+    overlay.colormap: turbo
+    # colour range of left/dic/overlay3d in the unit shown (px, mm, %, -); both zero: the 1st..99th percentile of each frame
+    overlay.range: [0.0, 0.0]
+
+/stereo/strain_node:
+  ros__parameters:
+    # 3d: dic/points -> dic/strain; 2d: left/dic/track -> left/dic/strain2d (one of: 3d, 2d) [read-only: a change needs a new reference, set it at start]
+    mode: 3d
+    # 2D only: metres per pixel (1.0 keeps pixels)
+    scale: 1.0
+    # strain window: odd number of grid points per side of the fit (virtual gauge = (window - 1) x grid step)
+    window: 15
+    # order of the window's polynomial fit
+    order: 1
+    # strain measure (one of: green_lagrange, engineering, hencky)
+    measure: green_lagrange
+    # windows with fewer valid points than this fraction give NaN
+    min_valid_fraction: 0.6
+    # Gaussian smoothing of the displacements (grid points, 0 = off)
+    smoothing_sigma: 0.0
+    # frames of the causal moving average of displacements (1 = off)
+    temporal_frames: 1
+
+/stereo/calibration_node:
+  ros__parameters:
+    # calibration target kind (one of: chessboard, charuco, circles, acircles) [read-only: a change needs a new reference, set it at start]
+    target: chessboard
+    # target rows (inner corners / squares / circles) [read-only: a change needs a new reference, set it at start]
+    rows: 7
+    # target columns [read-only: a change needs a new reference, set it at start]
+    cols: 9
+    # square or circle spacing (m) [read-only: a change needs a new reference, set it at start]
+    square: 0.01
+    # ArUco marker side (m), ChArUco only [read-only: a change needs a new reference, set it at start]
+    marker: 0.0
+    # ArUco dictionary, ChArUco only [read-only: a change needs a new reference, set it at start]
+    dictionary: DICT_5X5_100
+    # lens distortion model (one of: plumb_bob, rational_polynomial) [read-only: a change needs a new reference, set it at start]
+    distortion_model: plumb_bob
+    # views needed before ~/calibrate [read-only: a change needs a new reference, set it at start]
+    min_views: 8
+    # saved calibration to publish at start [read-only: a change needs a new reference, set it at start]
+    calibration_dir: ''
+    # where ~/save writes left.yaml, right.yaml and report.json
+    output_dir: calibration
+    # largest stamp difference (s) of a left/right pair [read-only: a change needs a new reference, set it at start]
+    sync_slop: 0.0
+    # offer only every n-th pair to the detector (CPU)
+    every_nth: 1
+

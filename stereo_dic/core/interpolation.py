@@ -1,0 +1,252 @@
+"""Sub-pixel image interpolation: bicubic B-spline (default), bicubic Keys, bilinear.
+
+The B-spline needs prefiltered coefficients. They are computed once per image, only over the
+rectangle the subsets cover (plus a margin that hides the truncated IIR filter's start-up), and
+stored as ONE float32 value per pixel: the 4 x 4 kernel weights are evaluated on the fly in the
+matching loop instead of a 16-coefficient table per pixel (which costs ~300 MB for 5 MP).
+Keys and bilinear interpolate the grey values directly (the "coefficients" are the image).
+
+The prefilter is hand-written in numba (neither OpenCV nor numpy has a B-spline prefilter):
+the standard causal/anti-causal recursion with the pole sqrt(3) - 2 and mirror boundaries.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from stereo_dic.errors import InputError
+
+INTERPOLATIONS = ("bspline", "keys", "bilinear")
+INTERP_CODE = {name: i for i, name in enumerate(INTERPOLATIONS)}
+# Pixels an interpolation stencil reaches beyond the floor of the sample position.
+STENCIL_BEFORE = 1
+STENCIL_AFTER = 2
+# Extra pixels prefiltered around the requested region so the recursion has settled
+# (|pole|^12 ~ 1.4e-7 of the grey value).
+PREFILTER_MARGIN = 12
+_POLE = math.sqrt(3.0) - 2.0
+_ROW_BLOCK = 16  # rows filtered together by _prefilter_rows
+
+
+@njit(cache=True, nogil=True)
+def _prefilter_rows(image, out, y0, x0, r0, r1):
+    """Horizontal B-spline prefilter of rows r0:r1 of out = image[y0:, x0:] (mirror ends).
+
+    The recursion along a row is one long dependency chain (latency bound, ~4 ns/px); so
+    ``_ROW_BLOCK`` rows are filtered side by side in a transposed buffer and the inner loop
+    runs across them (SIMD, throughput bound) - the same operations in the same order per
+    pixel, so the result is bit-identical to filtering row by row.
+    """
+    z = _POLE
+    cols = out.shape[1]
+    horizon = min(cols, 24)
+    buf = np.empty((cols, _ROW_BLOCK), dtype=np.float64)
+    s = np.empty(_ROW_BLOCK, dtype=np.float64)
+    for rb in range(r0, r1, _ROW_BLOCK):
+        nb = min(_ROW_BLOCK, r1 - rb)
+        for c in range(cols):
+            for k in range(nb):
+                buf[c, k] = image[y0 + rb + k, x0 + c]
+        for k in range(nb):
+            s[k] = buf[0, k]
+        zk = z
+        for j in range(1, horizon):
+            for k in range(nb):
+                s[k] += zk * buf[j, k]
+            zk *= z
+        for k in range(nb):
+            buf[0, k] = s[k]
+        for c in range(1, cols):
+            for k in range(nb):
+                buf[c, k] += z * buf[c - 1, k]
+        for k in range(nb):
+            buf[cols - 1, k] = (z / (z * z - 1.0)) * (buf[cols - 1, k] + z * buf[cols - 2, k])
+        for c in range(cols - 2, -1, -1):
+            for k in range(nb):
+                buf[c, k] = z * (buf[c + 1, k] - buf[c, k])
+        for k in range(nb):
+            for c in range(cols):
+                out[rb + k, c] = 6.0 * buf[c, k]
+
+
+@njit(cache=True, nogil=True)
+def _prefilter_cols(out, c0, c1):
+    """Vertical pass over columns c0:c1 in place, walking the rows (cache friendly)."""
+    z = _POLE
+    rows = out.shape[0]
+    w = c1 - c0
+    buf = np.empty((rows, w), dtype=np.float64)
+    for r in range(rows):
+        for c in range(w):
+            buf[r, c] = out[r, c0 + c]
+    first = np.zeros(w, dtype=np.float64)
+    zk = 1.0
+    for k in range(min(rows, 24)):
+        for c in range(w):
+            first[c] += zk * buf[k, c]
+        zk *= z
+    for c in range(w):
+        buf[0, c] = first[c]
+    for r in range(1, rows):
+        for c in range(w):
+            buf[r, c] += z * buf[r - 1, c]
+    for c in range(w):
+        buf[rows - 1, c] = (z / (z * z - 1.0)) * (buf[rows - 1, c] + z * buf[rows - 2, c])
+    for r in range(rows - 2, -1, -1):
+        for c in range(w):
+            buf[r, c] = z * (buf[r + 1, c] - buf[r, c])
+    for r in range(rows):
+        for c in range(w):
+            out[r, c0 + c] = 6.0 * buf[r, c]
+
+
+def _bspline_prefilter(image: np.ndarray, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+    """B-spline coefficients of image[y0:y1, x0:x1] (float32), both passes on the threads."""
+    from stereo_dic.core.icgn import run_parallel, threads
+
+    out = np.empty((y1 - y0, x1 - x0), dtype=np.float32)
+    n = 2 * threads()
+    bands = np.linspace(0, out.shape[0], n + 1).astype(int)
+    run_parallel(_prefilter_rows, [(image, out, y0, x0, int(bands[i]), int(bands[i + 1]))
+                                   for i in range(n) if bands[i + 1] > bands[i]])
+    blocks = list(range(0, out.shape[1], 64)) + [out.shape[1]]
+    groups = np.array_split(np.arange(len(blocks) - 1), n)
+    run_parallel(_prefilter_cols_many, [(out, np.array([blocks[i] for i in g] +
+                                                       [blocks[g[-1] + 1]], dtype=np.int64))
+                                        for g in groups if g.size])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _prefilter_cols_many(out, edges):
+    for i in range(edges.shape[0] - 1):
+        _prefilter_cols(out, edges[i], edges[i + 1])
+
+
+@njit(cache=True, nogil=True)
+def interpolate(flat, cols, x, y, mode):
+    """Value at (x, y) of a row-major image ``flat`` (1D) with ``cols`` columns.
+
+    mode 0: cubic B-spline on prefiltered coefficients, 1: Keys (a = -0.5), 2: bilinear.
+    The caller guarantees the stencil (x - 1 .. x + 2) fits; the indices are unsigned so
+    numba emits no negative-index wrap-around test (a third of the time per sample).
+    """
+    fx = math.floor(x)
+    fy = math.floor(y)
+    tx = x - fx
+    ty = y - fy
+    uc = np.uint64(cols)
+    one = np.uint64(1)
+    if mode == 2:
+        i00 = np.uint64(int(fy) * cols + int(fx))
+        i10 = i00 + uc
+        r0 = flat[i00] + tx * (flat[i00 + one] - flat[i00])
+        r1 = flat[i10] + tx * (flat[i10 + one] - flat[i10])
+        return r0 + ty * (r1 - r0)
+    if mode == 0:
+        sx = 1.0 - tx
+        wx0 = sx * sx * sx * (1.0 / 6.0)
+        wx3 = tx * tx * tx * (1.0 / 6.0)
+        wx1 = 2.0 / 3.0 - tx * tx + 0.5 * tx * tx * tx
+        wx2 = 1.0 - wx0 - wx1 - wx3
+        sy = 1.0 - ty
+        wy0 = sy * sy * sy * (1.0 / 6.0)
+        wy3 = ty * ty * ty * (1.0 / 6.0)
+        wy1 = 2.0 / 3.0 - ty * ty + 0.5 * ty * ty * ty
+        wy2 = 1.0 - wy0 - wy1 - wy3
+    else:
+        wx0 = 0.5 * tx * (-1.0 + tx * (2.0 - tx))
+        wx1 = 1.0 + tx * tx * (-2.5 + 1.5 * tx)
+        wx3 = 0.5 * tx * tx * (tx - 1.0)
+        wx2 = 1.0 - wx0 - wx1 - wx3
+        wy0 = 0.5 * ty * (-1.0 + ty * (2.0 - ty))
+        wy1 = 1.0 + ty * ty * (-2.5 + 1.5 * ty)
+        wy3 = 0.5 * ty * ty * (ty - 1.0)
+        wy2 = 1.0 - wy0 - wy1 - wy3
+    two = np.uint64(2)
+    three = np.uint64(3)
+    a0 = np.uint64((int(fy) - 1) * cols + int(fx) - 1)
+    a1 = a0 + uc
+    a2 = a1 + uc
+    a3 = a2 + uc
+    r0 = wx0 * flat[a0] + wx1 * flat[a0 + one] + wx2 * flat[a0 + two] + wx3 * flat[a0 + three]
+    r1 = wx0 * flat[a1] + wx1 * flat[a1 + one] + wx2 * flat[a1 + two] + wx3 * flat[a1 + three]
+    r2 = wx0 * flat[a2] + wx1 * flat[a2 + one] + wx2 * flat[a2 + two] + wx3 * flat[a2 + three]
+    r3 = wx0 * flat[a3] + wx1 * flat[a3 + one] + wx2 * flat[a3 + two] + wx3 * flat[a3 + three]
+    return wy0 * r0 + wy1 * r1 + wy2 * r2 + wy3 * r3
+
+
+@dataclass(frozen=True)
+class PreparedImage:
+    """Interpolation coefficients of a rectangle of one image.
+
+    ``coef[r, c]`` belongs to image pixel (x0 + c, y0 + r); ``mode`` is the interpolation code.
+    Sample positions (x, y) in image pixels are valid for interpolation when
+    x0 + 1 <= x < x0 + cols - 3 and likewise in y (the stencil fits).
+    """
+
+    coef: np.ndarray
+    x0: int
+    y0: int
+    mode: int
+    image_shape: tuple[int, int]
+
+
+def _as_image(image: np.ndarray) -> np.ndarray:
+    arr = np.asarray(image)
+    if arr.ndim != 2 or arr.shape[0] < 4 or arr.shape[1] < 4:
+        raise InputError(f"need a 2D grey image of at least 4 x 4 pixels, got shape {arr.shape}")
+    if arr.dtype not in (np.uint8, np.uint16, np.float32, np.float64):
+        arr = arr.astype(np.float32)
+    return np.ascontiguousarray(arr)
+
+
+def prepare_image(image: np.ndarray, interpolation: str = "bspline", *,
+                  region: tuple[int, int, int, int] | None = None) -> PreparedImage:
+    """Coefficients for ``interpolation`` over ``region`` = (x0, y0, x1, y1) (exclusive ends).
+
+    The region is grown by the prefilter margin and clipped to the image; None = whole image.
+    """
+    if interpolation not in INTERP_CODE:
+        raise InputError(f"interpolation must be one of {INTERPOLATIONS}, got {interpolation!r}")
+    img = _as_image(image)
+    h, w = img.shape
+    if region is None:
+        x0, y0, x1, y1 = 0, 0, w, h
+    else:
+        x0, y0, x1, y1 = (int(v) for v in region)
+    mode = INTERP_CODE[interpolation]
+    pad = PREFILTER_MARGIN if mode == 0 else 0
+    x0, y0 = max(0, x0 - pad), max(0, y0 - pad)
+    x1, y1 = min(w, x1 + pad), min(h, y1 + pad)
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        raise InputError(f"interpolation region {region} is empty inside the {w}x{h} image")
+    if mode == 0:
+        coef = _bspline_prefilter(img, y0, y1, x0, x1)
+    else:
+        coef = np.ascontiguousarray(img[y0:y1, x0:x1], dtype=np.float32)
+    return PreparedImage(coef, x0, y0, mode, (h, w))
+
+
+def node_gradients(prepared: PreparedImage) -> tuple[np.ndarray, np.ndarray]:
+    """(d/dx, d/dy) of the interpolant at the integer pixels of ``prepared``, float32.
+
+    For the B-spline these are the exact spline derivatives at the nodes ([-1 0 1]/2 across,
+    [1 4 1]/6 along); for Keys and bilinear the central difference (Keys' own node
+    derivative). The outermost pixels get 0.
+    """
+    c = prepared.coef.astype(np.float64)
+    gx = np.zeros(c.shape, dtype=np.float32)
+    gy = np.zeros(c.shape, dtype=np.float32)
+    dx = (c[:, 2:] - c[:, :-2]) * 0.5
+    dy = (c[2:, :] - c[:-2, :]) * 0.5
+    if prepared.mode == 0:
+        gx[1:-1, 1:-1] = (dx[:-2] + 4.0 * dx[1:-1] + dx[2:]) / 6.0
+        gy[1:-1, 1:-1] = (dy[:, :-2] + 4.0 * dy[:, 1:-1] + dy[:, 2:]) / 6.0
+    else:
+        gx[:, 1:-1] = dx
+        gy[1:-1, :] = dy
+    return gx, gy

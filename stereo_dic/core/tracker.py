@@ -1,0 +1,713 @@
+"""The online subset tracker: holds the reference, takes one image at a time.
+
+Per frame: interpolation coefficients over the rectangle the subsets will reach; IC-GN for
+every point from its previous warp (warm start); points that fail are re-grown from good
+neighbours (reliability-guided); if too many fail (loss or sudden large motion), a cold start
+from template-matched seeds. Then the neighbour median/MAD outlier test. Optionally the
+reference is moved to the current image (ZNCC degraded or every N frames) with the warps
+composed back to the original reference, so large strain and rotation can be followed.
+
+Warps in results are at the reference points (not the subset centres) relative to the
+ORIGINAL reference: affine [u, ux, uy, v, vx, vy], quadratic
+[u, ux, uy, uxx, uxy, uyy, v, vx, vy, vxx, vxy, vyy] (u = ... + uxx dx^2 / 2 + uxy dx dy ...).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from stereo_dic.core import icgn, seeding
+from stereo_dic.core.grid import (
+    check_subset_size,
+    grid_neighbours,
+    make_grid,
+    nearest_neighbours,
+    roi_mask,
+    subsets_inside,
+)
+from stereo_dic.core.interpolation import INTERPOLATIONS, node_gradients, prepare_image
+from stereo_dic.core.pattern import estimate_noise
+from stereo_dic.errors import InputError, TrackingError
+
+SHAPE_FUNCTIONS = ("affine", "quadratic")
+# Pixel test for subsets straddling the specimen's edge: a pixel is flat when the gradient
+# energy over the TEXTURE_WINDOW around it is below FLAT_LEVEL x the noise-only value; flat
+# pixels count as background where a square of FLAT_PATCH x the subset size of them fits (a
+# morphological opening); at most 1 - TEXTURED_FRACTION of a subset may be background.
+# 0.6 dropped 0.35 % of DIC Challenge Sample 14's subsets (large dark speckles), 1.0 none
+# with texture; background wider than a subset is found either way.
+TEXTURE_WINDOW = 7
+FLAT_LEVEL = 2.0
+FLAT_PATCH = 1.0
+TEXTURED_FRACTION = 0.97
+SOLVERS = ("icgn", "lm")
+REFERENCE_UPDATES = ("never", "zncc", "every_n")
+
+
+@dataclass(frozen=True)
+class TrackerSettings:
+    """Everything the tracker needs to know; the tracker node builds it from its parameters.
+
+    ``smoothing_sigma``: Gaussian pre-smoothing (px) of every image; 0.6-0.8 removes most of
+    the S-shaped sub-pixel bias of noisy images (Sample 3: 0.0047 -> 0.0010 px), 0 = off.
+    ``pilot_prediction``: before the warm start, solve ~1 % of the points and add the frame's
+    increment (an affine field fitted over them) to every guess (saves ~1 iteration/point).
+    ``velocity_prediction``: add the last frame-to-frame translation to the guess.
+    ``convergence_tol``: norm of the warp update, translations in px and gradient terms
+    scaled to the subset edge (so it reads as the largest change of a subset point, px).
+    ``zncc_min``: below it a point is invalid. Seeds: ``seeds_per_region`` candidates per
+    region (``seed_regions`` 0 = one region per thread), searched within ``seed_search_radius``
+    px of the predicted position (whole image at 1/4 resolution if that fails), accepted at
+    ``seed_zncc_min``. ``min_texture``: at ``set_reference`` a subset is invalid (status FLAT,
+    NaN) when its gradient energy min(sum gx^2, sum gy^2) is below ``min_texture`` times what
+    the image noise alone gives (pure noise scores ~1, a good speckle subset hundreds), or
+    when less than 97 % of its pixels are textured (same test over 7 x 7 px); so the flat
+    background around a specimen is never matched, subsets straddling its edge are refused
+    and seeds land on the specimen; 0 = off. ``reseed_fraction``: if fewer than this
+    fraction of the points that were good in the last frame stay good, the frame is
+    re-seeded from scratch.
+    Reference update: 'never', 'zncc' (median ZNCC of the valid points below
+    ``reference_update_zncc`` or the valid fraction dropped below ``reference_update_valid``)
+    or 'every_n' (every ``reference_update_every`` frames).
+    Outlier test: with p_nb the displacement each grid neighbour predicts at the point from
+    its own warp (value + gradient x distance), a point is invalid when |d - median(p_nb)| >
+    ``outlier_threshold`` * (median |p_nb - median(p_nb)| + ``outlier_epsilon``) for u or v.
+    """
+
+    subset_size: int = 21
+    step: int = 10
+    shape_function: str = "affine"
+    interpolation: str = "bspline"
+    solver: str = "icgn"
+    max_iterations: int = 30
+    convergence_tol: float = 1e-3
+    zncc_min: float = 0.85
+    seeds_per_region: int = 3
+    seed_regions: int = 0
+    seed_search_radius: int = 48
+    seed_zncc_min: float = 0.9
+    min_texture: float = 4.0
+    reseed_fraction: float = 0.5
+    reference_update: str = "never"
+    reference_update_zncc: float = 0.95
+    reference_update_valid: float = 0.9
+    reference_update_every: int = 10
+    outlier_filter: bool = True
+    outlier_threshold: float = 3.0
+    outlier_epsilon: float = 0.05
+    velocity_prediction: bool = False
+    pilot_prediction: bool = True
+    smoothing_sigma: float = 0.0
+    target_margin: int = 16
+
+    def __post_init__(self) -> None:
+        try:
+            check_subset_size(self.subset_size)
+        except InputError as exc:
+            raise InputError(f"TrackerSettings: {exc}") from None
+        checks = [
+            (self.shape_function in SHAPE_FUNCTIONS, f"shape_function must be one of "
+             f"{SHAPE_FUNCTIONS}, got {self.shape_function!r}"),
+            (self.interpolation in INTERPOLATIONS, f"interpolation must be one of "
+             f"{INTERPOLATIONS}, got {self.interpolation!r}"),
+            (self.solver in SOLVERS, f"solver must be one of {SOLVERS}, got {self.solver!r}"),
+            (self.reference_update in REFERENCE_UPDATES, "reference_update must be one of "
+             f"{REFERENCE_UPDATES}, got {self.reference_update!r}"),
+            (_is_int(self.step) and self.step >= 1, "step must be a positive integer"),
+            (_is_int(self.max_iterations) and self.max_iterations >= 1,
+             "max_iterations must be a positive integer"),
+            (self.convergence_tol > 0, "convergence_tol must be positive"),
+            (-1 <= self.zncc_min <= 1 and -1 <= self.seed_zncc_min <= 1
+             and -1 <= self.reference_update_zncc <= 1, "ZNCC thresholds must be in [-1, 1]"),
+            (_is_int(self.seeds_per_region) and self.seeds_per_region >= 1,
+             "seeds_per_region must be a positive integer"),
+            (_is_int(self.seed_regions) and self.seed_regions >= 0,
+             "seed_regions must be an integer >= 0 (0 = one per thread)"),
+            (_is_int(self.seed_search_radius) and self.seed_search_radius >= 1,
+             "seed_search_radius must be a positive integer (px)"),
+            (0 <= self.reseed_fraction <= 1 and 0 <= self.reference_update_valid <= 1,
+             "reseed_fraction and reference_update_valid must be in [0, 1]"),
+            (_is_int(self.reference_update_every) and self.reference_update_every >= 1,
+             "reference_update_every must be a positive integer"),
+            (self.outlier_threshold > 0 and self.outlier_epsilon >= 0,
+             "outlier_threshold must be positive and outlier_epsilon >= 0"),
+            (_is_int(self.target_margin) and self.target_margin >= 2,
+             "target_margin must be an integer >= 2 (px)"),
+            (0 <= self.smoothing_sigma <= 5, "smoothing_sigma must be in [0, 5] px"),
+            (math.isfinite(self.min_texture) and self.min_texture >= 0,
+             "min_texture must be >= 0 (0 = keep flat subsets)"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise InputError(f"TrackerSettings: {msg}")
+
+    @property
+    def order(self) -> int:
+        return icgn.ORDER_CODE[self.shape_function]
+
+    @property
+    def n_params(self) -> int:
+        return 6 if self.shape_function == "affine" else 12
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
+@dataclass
+class TrackResult:
+    """Per-point results of one frame, flat (N,) arrays; ``.reshape(grid_shape)`` for maps.
+
+    ``points`` are the (original) reference positions; ``u, v`` the displacement there;
+    ``sigma`` the predicted displacement standard deviation per component (px):
+    sqrt(noise variance of the image pair / sum of squared subset gradients), mean of u and v,
+    the pair's noise estimated from the frame's matching residuals (``noise_std`` per image);
+    ``warp`` (N, 6 | 12) as described in the module docstring. Invalid points carry NaN in
+    every float field. ``status``: icgn status code (OK, NOT_CONVERGED, FLAT for subsets
+    without enough texture, NOT_TRIED, ...). ``failure``: empty when the frame was tracked,
+    else why no point is valid (e.g. no seed found), so an empty result is never silent.
+    """
+
+    points: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    zncc: np.ndarray
+    valid: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    sigma: np.ndarray
+    warp: np.ndarray
+    grid_shape: tuple[int, int] | None
+    status: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int8))
+    outliers: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    reseeded: bool = False
+    reference_updated: bool = False
+    reference_count: int = 1
+    seconds: float = 0.0
+    noise_std: float = float("nan")
+    failure: str = ""
+
+    @property
+    def valid_fraction(self) -> float:
+        return float(self.valid.mean()) if self.valid.size else 0.0
+
+
+class Tracker:
+    """Subset tracker for one camera (see the module docstring)."""
+
+    def __init__(self, settings: TrackerSettings | None = None) -> None:
+        self.settings = settings or TrackerSettings()
+        self._subsets: icgn.ReferenceSubsets | None = None
+
+    # ----------------------------------------------------------------- reference
+    def set_reference(self, image: np.ndarray, points: np.ndarray | None = None, *,
+                      grid_shape: tuple[int, int] | None = None,
+                      valid: np.ndarray | None = None,
+                      initial_guess: np.ndarray | None = None,
+                      roi=None) -> None:
+        """Make ``image`` the (original) reference.
+
+        ``points`` None: a grid (settings.subset_size, step) over the image or ``roi``.
+        Otherwise arbitrary (N, 2) positions (e.g. the right camera's stereo-matched points);
+        neighbours come from ``grid_shape`` adjacency when given, else nearest neighbours.
+        ``valid`` (N,) excludes points; ``initial_guess`` (N, 2) displacement or (N, 6 | 12)
+        warp at the points is the first frame's starting guess (else seeds are searched).
+        Subsets without enough texture (``settings.min_texture``) are excluded too: after
+        the call ``inside`` marks the points that are followed, ``texture`` and
+        ``textured_fraction`` hold the scores; raises TrackingError when none is left.
+        """
+        s = self.settings
+        raw = _check_image(image)
+        img = self._smooth(raw)
+        mask = roi_mask(img.shape, roi)
+        if points is None:
+            grid = make_grid(img.shape, subset_size=s.subset_size, step=s.step, roi=roi)
+            pts, grid_shape, inside = grid.points, grid.grid_shape, grid.inside
+        else:
+            pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+            if grid_shape is not None and int(np.prod(grid_shape)) != pts.shape[0]:
+                raise InputError(f"grid_shape {grid_shape} does not match {pts.shape[0]} points")
+            inside = subsets_inside(mask, pts, s.subset_size)
+        n = pts.shape[0]
+        if valid is not None:
+            valid = np.asarray(valid, dtype=bool).reshape(-1)
+            if valid.shape[0] != n:
+                raise InputError(f"valid has {valid.shape[0]} entries for {n} points")
+            inside = inside & valid
+        if not inside.any():
+            raise TrackingError("no subset fits inside the image and the region of interest: "
+                                "enlarge the ROI or reduce subset_size")
+        self._args = dict(points=None if points is None else pts, grid_shape=grid_shape,
+                          valid=valid, roi=roi)
+        self.points = pts
+        self.grid_shape = tuple(grid_shape) if grid_shape is not None else None
+        self.inside = inside
+        self.neighbours = (grid_neighbours(self.grid_shape) if self.grid_shape is not None
+                           else nearest_neighbours(pts))
+        self._outlier_nb = (_grid_neighbours8(self.grid_shape) if self.grid_shape is not None
+                            else _csr_to_dense(self.neighbours))
+        self.noise_std = estimate_noise(img)
+        self.reference_image = img
+        self._original_image = img
+        # Accumulated state: warp original -> current reference at the original points, the
+        # reference points in the current reference, alive = still followed.
+        self._base = np.zeros((n, 12))
+        self._base_var = np.zeros(n)
+        self._alive = inside.copy()
+        self._build_reference(img, pts)
+        self._mark_textureless(raw)
+        self._frames_since_update = 0
+        self.reference_count = 1
+        self.frame_count = 0
+        self._prev = None
+        self._prev2 = None
+        if initial_guess is not None:
+            self._prev = self._subsets.centre_warps(_guess_to_warps(initial_guess, n))
+
+    def _mark_textureless(self, raw: np.ndarray) -> None:
+        """Subsets without enough texture (flat background) are out from the start; the
+        connected parts of what is left are where seeds must be found."""
+        s = self.settings
+        self.texture, self.textured_fraction = self._texture_ratio(raw)
+        fitted = self._alive.copy()
+        if s.min_texture > 0:
+            self._alive &= ((self.texture >= s.min_texture)
+                            & (self.textured_fraction >= TEXTURED_FRACTION))
+        self._flat = fitted & ~self._alive
+        self.inside = self.inside & ~self._flat  # what the reference cloud marks as valid
+        if not self._alive.any():
+            raise TrackingError(
+                f"none of the {int(fitted.sum())} subsets inside the image/ROI has enough "
+                f"texture (at least min_texture = {s.min_texture:g} x the noise-only level, "
+                f"best {float(self.texture.max(initial=0.0)):.2f}, and "
+                f"{100 * TEXTURED_FRACTION:.0f} % of its pixels off flat background, best "
+                f"{100 * float(self.textured_fraction.max(initial=0.0)):.0f} %): check the "
+                "image (exposure, focus, speckle pattern), the ROI and the subset size, or "
+                "lower min_texture (0 = off)")
+        if self.grid_shape is not None:
+            self._components = seeding.grid_components(self._alive, self.grid_shape)
+        else:
+            self._components = seeding.graph_components(self._alive, self.neighbours)
+
+    def _texture_ratio(self, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per subset: its gradient energy min(sum gx^2, sum gy^2) over the value white noise
+        of the image's noise level gives through the same smoothing and gradient operator
+        (~1 for noise alone), and the fraction of its pixels that are not background (see
+        ``FLAT_LEVEL``).
+
+        Relative to the noise, not to the pattern: a flat background has no typical value of
+        its own, and the predicted displacement std alone is no test (for pure noise it is
+        ~0.06 px with 21 px subsets but ~0.03 px with 41 px subsets). The pixel test refuses
+        subsets that straddle the specimen's edge: they follow the textured part only and are
+        biased by ~0.05 px at the point (the window lets ~3 px of background in).
+        """
+        s = self.settings
+        sub = self._subsets
+        sigma = max(estimate_noise(raw), _noise_floor(raw))
+        gain_x, gain_y = self._noise_gradient_gain()
+        area = (2 * sub.half + 1) ** 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.minimum(sub.sum_gx2 / gain_x, sub.sum_gy2 / gain_y) / (area * sigma ** 2)
+        ratio = np.where(self._alive, np.nan_to_num(ratio, nan=0.0, posinf=0.0), 0.0)
+        fraction = np.zeros(len(ratio))
+        if s.min_texture <= 0:
+            return ratio, fraction + 1.0
+        win = (TEXTURE_WINDOW, TEXTURE_WINDOW)
+        local = np.minimum(
+            cv2.boxFilter(sub.gx.astype(np.float32) ** 2, cv2.CV_32F, win) / gain_x,
+            cv2.boxFilter(sub.gy.astype(np.float32) ** 2, cv2.CV_32F, win) / gain_y)
+        flat = (local < FLAT_LEVEL * sigma ** 2).astype(np.uint8)
+        # Background is flat over a large patch; flat spots inside a pattern (gaps between
+        # speckles, the plateau of a large speckle) are small and are opened away.
+        k = max(5, int(round(FLAT_PATCH * (2 * sub.half + 1))) | 1)
+        background = cv2.morphologyEx(flat, cv2.MORPH_OPEN, np.ones((k, k), np.uint8))
+        integral = cv2.integral(background, sdepth=cv2.CV_32S)
+        ok = self._alive
+        h = sub.half
+        x0, y0 = sub.cx[ok] - sub.rox - h, sub.cy[ok] - sub.roy - h
+        x1, y1 = x0 + 2 * h + 1, y0 + 2 * h + 1
+        count = area - (integral[y1, x1] - integral[y0, x1] - integral[y1, x0]
+                        + integral[y0, x0])
+        fraction[ok] = count / area
+        return ratio, fraction
+
+    def _noise_gradient_gain(self) -> tuple[float, float]:
+        """sum of squared impulse responses of smoothing + interpolant gradient (x, y): the
+        gradient variance per unit variance of white image noise."""
+        m = 24
+        delta = np.zeros((2 * m + 1, 2 * m + 1), dtype=np.float32)
+        delta[m, m] = 1.0
+        gx, gy = node_gradients(prepare_image(self._smooth(delta), self.settings.interpolation))
+        return float(np.sum(gx.astype(np.float64) ** 2)), float(np.sum(gy.astype(np.float64) ** 2))
+
+    def reset_reference(self, image: np.ndarray) -> None:
+        """Start over with ``image`` as the reference and the same points / grid / ROI."""
+        a = self._args
+        self.set_reference(image, a["points"], grid_shape=a["grid_shape"], valid=a["valid"],
+                           roi=a["roi"])
+
+    def _smooth(self, img: np.ndarray) -> np.ndarray:
+        sigma = self.settings.smoothing_sigma
+        if sigma <= 0:
+            return img
+        return cv2.GaussianBlur(img.astype(np.float32), (0, 0), sigma)
+
+    def _build_reference(self, img: np.ndarray, ref_points: np.ndarray) -> None:
+        s = self.settings
+        usable = self._alive
+        self._subsets = icgn.ReferenceSubsets(
+            img, np.where(usable[:, None], ref_points, np.nan), subset_size=s.subset_size,
+            interpolation=s.interpolation, order=s.order, solver=icgn.SOLVER_CODE[s.solver])
+        self._alive = usable & self._subsets.ok
+        self.reference_image = img
+        self._ref_points = ref_points
+
+    @property
+    def has_reference(self) -> bool:
+        return self._subsets is not None
+
+    @property
+    def reference_points(self) -> np.ndarray:
+        """Where the original points sit in the current reference image (N, 2)."""
+        return self._ref_points
+
+    # ----------------------------------------------------------------- tracking
+    def track(self, image: np.ndarray) -> TrackResult:
+        """Match every point in ``image``; returns results relative to the original reference."""
+        if self._subsets is None:
+            raise TrackingError("set_reference must be called before track")
+        t0 = time.perf_counter()
+        s = self.settings
+        img = self._smooth(_check_image(image))
+        if img.shape != self.reference_image.shape:
+            raise InputError(f"image shape {img.shape} differs from the reference "
+                             f"{self.reference_image.shape}")
+        sub = self._subsets
+        alive = self._alive
+        kw = dict(max_iterations=s.max_iterations, tol=s.convergence_tol)
+        reseeded = False
+        sol = None
+        if self._prev is not None:
+            guess = self._prev.copy()
+            if s.velocity_prediction and self._prev2 is not None:
+                vel = self._prev[:, [0, 6]] - self._prev2[:, [0, 6]]
+                guess[:, [0, 6]] += np.nan_to_num(vel)
+            warm = alive & np.all(np.isfinite(guess), axis=1)
+            prepared = self._prepare(img, guess, warm)
+            sol = seeding.Solution.empty(len(alive))
+            sol.warps[:] = guess
+            todo = np.nonzero(warm)[0]
+            if s.pilot_prediction:
+                todo = self._pilot_predict(prepared, sol, todo, kw)
+            seeding.refine(sub, prepared, sol, todo, **kw)
+            good = sol.good(s.zncc_min) & alive
+            expected = max(1, int(warm.sum()))
+            if good.sum() < s.reseed_fraction * expected:
+                sol = None  # lost or sudden large motion: start from seeds
+            elif (alive & ~good).any():
+                tried = ~alive | good
+                seeding.propagate(sub, prepared, sol, np.where(alive, 0, -1), good.copy(),
+                                  tried, self.neighbours, zncc_min=s.zncc_min, **kw)
+        if sol is None:
+            reseeded = True
+            predicted = np.zeros((len(alive), 2))
+            if self._prev is not None:
+                last = self._prev[alive][:, [0, 6]]
+                last = last[np.all(np.isfinite(last), axis=1)]
+                if last.size:
+                    predicted[:] = np.median(last, axis=0)
+            # Coefficients around the points and the search window first; the whole image
+            # only if nothing was found there (the coarse search looks everywhere).
+            reach = np.zeros((len(alive), 12))
+            reach[:, 0], reach[:, 6] = predicted[:, 0], predicted[:, 1]
+            prepared = self._prepare(img, reach, alive, extra=s.seed_search_radius)
+            params = seeding.SeedParams(
+                per_region=s.seeds_per_region, search_radius=s.seed_search_radius,
+                zncc_min=s.seed_zncc_min, regions=s.seed_regions, accept_zncc=s.zncc_min, **{
+                    "max_iterations": s.max_iterations, "tol": s.convergence_tol})
+            sol = seeding.cold_start(sub, self.reference_image, img, prepared, alive,
+                                     self.neighbours, predicted, params,
+                                     components=self._components, texture=self.texture)
+            if not sol.good(s.zncc_min).any() and prepared.coef.shape != img.shape:
+                prepared = prepare_image(img, s.interpolation)
+                sol = seeding.cold_start(sub, self.reference_image, img, prepared, alive,
+                                         self.neighbours, predicted, params,
+                                         components=self._components, texture=self.texture)
+        result = self._finish(sol, reseeded, img)
+        if not result.valid.any():
+            result.failure = self._failure_reason(sol, reseeded)
+        result.seconds = time.perf_counter() - t0
+        return result
+
+    def _failure_reason(self, sol: seeding.Solution, reseeded: bool) -> str:
+        s = self.settings
+        n_alive = int(self._alive.sum())
+        if not self._alive.any():
+            return "no point is left to track (all were lost at earlier reference updates)"
+        if reseeded and not sol.good(s.zncc_min).any():
+            return (f"no seed found: none of the seed candidates on the {n_alive} textured "
+                    f"subsets matched with ZNCC >= {s.seed_zncc_min:g} within "
+                    f"{s.seed_search_radius} px or on the coarse whole-image search (image "
+                    "unrelated to the reference, or motion/deformation too large)")
+        return (f"no point valid: none of the {n_alive} textured subsets matched with ZNCC >= "
+                f"{s.zncc_min:g} and passed the outlier test")
+
+    def _pilot_predict(self, prepared, sol: seeding.Solution, todo: np.ndarray,
+                       kw: dict) -> np.ndarray:
+        """Solve ~1 % of the points first and add the frame's increment, fitted as an affine
+        field over them, to the other points' guesses; returns the points still to solve.
+
+        A guess within a few thousandths of a pixel saves about one IC-GN iteration per point
+        for any motion that is smooth over the field (rigid motion, uniform strain rate).
+        """
+        if todo.size < 400:
+            return todo
+        sub = self._subsets
+        # 50..200 pilots: they start from the previous warp (several iterations each), so
+        # a tenth of a small grid as pilots cost more than their prediction saves.
+        n_pilots = min(200, max(50, todo.size // 40))
+        pilots = todo[:: max(1, todo.size // n_pilots)]
+        before = sol.warps[pilots].copy()
+        seeding.refine(sub, prepared, sol, pilots, **kw)
+        ok = sol.good(self.settings.zncc_min)[pilots]
+        if ok.sum() < 12:
+            return todo
+        x = sub.cx[pilots][ok].astype(np.float64)
+        y = sub.cy[pilots][ok].astype(np.float64)
+        A = np.column_stack([np.ones_like(x), x, y])
+        coefs = []
+        for col in (0, 6):
+            d = sol.warps[pilots[ok], col] - before[ok, col]
+            keep = np.ones(d.size, dtype=bool)
+            for _ in range(2):  # least squares, then again without the gross residuals
+                c, *_ = np.linalg.lstsq(A[keep], d[keep], rcond=None)
+                r = np.abs(A @ c - d)
+                keep = r <= 3.0 * np.median(r) + 1e-3
+            coefs.append(c)
+        rest = np.setdiff1d(todo, pilots[ok], assume_unique=True)
+        cx = sub.cx[rest].astype(np.float64)
+        cy = sub.cy[rest].astype(np.float64)
+        for col, c in zip((0, 6), coefs, strict=True):
+            sol.warps[rest, col] += c[0] + c[1] * cx + c[2] * cy
+            sol.warps[rest, col + 1] += c[1]
+            sol.warps[rest, col + 2] += c[2]
+        return rest
+
+    def _prepare(self, img: np.ndarray, guess: np.ndarray, which: np.ndarray, *,
+                 extra: int = 0):
+        """Coefficients over the bounding box of where the subsets are expected to land."""
+        s = self.settings
+        sub = self._subsets
+        if not which.any():
+            return prepare_image(img, s.interpolation, region=(0, 0, 4, 4))
+        cx = sub.cx[which] + guess[which, 0]
+        cy = sub.cy[which] + guess[which, 6]
+        grad = np.abs(guess[which][:, [1, 2, 7, 8]]).max(initial=0.0)
+        reach = sub.half * (1.0 + grad) + s.target_margin + 3 + extra
+        region = (int(math.floor(cx.min() - reach)), int(math.floor(cy.min() - reach)),
+                  int(math.ceil(cx.max() + reach)) + 1, int(math.ceil(cy.max() + reach)) + 1)
+        return prepare_image(img, s.interpolation, region=region)
+
+    def _finish(self, sol: seeding.Solution, reseeded: bool, img: np.ndarray) -> TrackResult:
+        s = self.settings
+        sub = self._subsets
+        n = len(self._alive)
+        good = sol.good(s.zncc_min) & self._alive
+        # Relative warp at the reference points, then composed with the accumulated base.
+        rel = sub.point_warps(np.where(good[:, None], sol.warps, np.nan))
+        total = np.full((n, 12), np.nan)
+        if good.any():
+            out = np.empty((int(good.sum()), 12))
+            icgn.compose_warps(np.ascontiguousarray(rel[good]),
+                               np.ascontiguousarray(self._base[good]), out)
+            total[good] = out
+        outliers = np.zeros(n, dtype=bool)
+        if s.outlier_filter and good.any():
+            outliers = _outliers(self.points, total, good, self._outlier_nb,
+                                 s.outlier_threshold, s.outlier_epsilon)
+        valid = good & ~outliers
+        pair_var = self._pair_noise_variance(sol, good)
+        var_now = 0.5 * pair_var * (1.0 / np.maximum(sub.sum_gx2, 1e-12)
+                                    + 1.0 / np.maximum(sub.sum_gy2, 1e-12))
+        sigma = np.sqrt(self._base_var + var_now)
+        # Keep the warps at the centres as the next frame's guess (outliers re-grown then).
+        self._prev2 = self._prev
+        self._prev = np.where(valid[:, None], sol.warps, np.nan)
+        self.frame_count += 1
+        self._frames_since_update += 1
+        result = self._make_result(total, sol, valid, sigma, outliers, reseeded)
+        result.noise_std = math.sqrt(0.5 * pair_var)
+        if self._should_update(result):
+            self._update_reference(img, total, valid, var_now)
+            result.reference_updated = True
+        result.reference_count = self.reference_count
+        return result
+
+    def _pair_noise_variance(self, sol: seeding.Solution, good: np.ndarray) -> float:
+        """Noise variance of (reference - current) per pixel, from the matching residuals.
+
+        sum(e^2) = 2 (1 - ZNCC) sum((f - f_m)^2); the median over the good points of
+        sum(e^2) / (pixels - parameters) is robust to the few badly matched subsets. It also
+        holds interpolation and shape-function mismatch, which are real errors too. With
+        fewer than 5 good points: twice the reference's Immerkaer noise estimate.
+        """
+        sub = self._subsets
+        if good.sum() < 5:
+            return 2.0 * self.noise_std ** 2
+        dof = (2 * sub.half + 1) ** 2 - sub.n_params
+        e2 = 2.0 * np.maximum(1.0 - sol.zncc[good], 0.0) * sub.fnorm[good] ** 2
+        return float(np.median(e2) / dof)
+
+    def _make_result(self, total, sol, valid, sigma, outliers, reseeded) -> TrackResult:
+        s = self.settings
+        cols = icgn.FIRST_ORDER_INDEX if s.order == 1 else np.arange(12)
+        warp = np.where(valid[:, None], total[:, cols], np.nan)
+        nan = np.where(valid, 0.0, np.nan)
+        return TrackResult(
+            points=self.points, u=warp[:, 0].copy(), v=warp[:, 3 if s.order == 1 else 6].copy(),
+            zncc=sol.zncc + nan, valid=valid, iterations=sol.iterations.astype(np.int32),
+            converged=sol.status == icgn.OK, sigma=sigma + nan, warp=warp,
+            grid_shape=self.grid_shape,
+            status=np.where(self._flat, icgn.FLAT, sol.status).astype(np.int8), outliers=outliers,
+            reseeded=reseeded, reference_count=self.reference_count)
+
+    # ----------------------------------------------------------------- reference update
+    def _should_update(self, r: TrackResult) -> bool:
+        s = self.settings
+        if s.reference_update == "never" or not r.valid.any():
+            return False
+        if s.reference_update == "every_n":
+            return self._frames_since_update >= s.reference_update_every
+        # Points that left the image are no reason to move the reference.
+        lost = (r.status == icgn.LEFT_IMAGE) | (r.status == icgn.NOT_TRIED)
+        in_view = max(1, int((self._alive & ~lost).sum()))
+        return (float(np.median(r.zncc[r.valid])) < s.reference_update_zncc
+                or r.valid.sum() < s.reference_update_valid * in_view)
+
+    def _update_reference(self, img: np.ndarray, total: np.ndarray, valid: np.ndarray,
+                          var_now: np.ndarray) -> None:
+        """Make ``img`` the current reference; its points are where the points are now."""
+        self._alive = self._alive & valid
+        self._base = np.where(valid[:, None], total, 0.0)
+        self._base_var = self._base_var + np.where(valid, var_now, 0.0)
+        ref_points = self.points + np.where(valid[:, None], total[:, [0, 6]], np.nan)
+        self._build_reference(img, ref_points)
+        self._prev = np.zeros((len(self._alive), 12))
+        self._prev2 = None
+        self._frames_since_update = 0
+        self.reference_count += 1
+
+
+def _check_image(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim != 2:
+        raise InputError(f"the tracker takes 2D grey images, got shape {img.shape}")
+    if img.dtype not in (np.uint8, np.uint16, np.float32, np.float64):
+        raise InputError(f"image dtype must be uint8, uint16 or float32, got {img.dtype}")
+    return np.ascontiguousarray(img)
+
+
+def _noise_floor(img: np.ndarray) -> float:
+    """Smallest noise std to assume: quantisation for integer images, so a noise-free
+    rendering's flat background still scores 0 instead of 0 / 0."""
+    if np.issubdtype(img.dtype, np.integer):
+        return 1.0 / math.sqrt(12.0)
+    return 1e-3 * float(np.std(img)) + 1e-12
+
+
+def _guess_to_warps(guess: np.ndarray, n: int) -> np.ndarray:
+    g = np.asarray(guess, dtype=np.float64)
+    if g.ndim != 2 or g.shape[0] != n or g.shape[1] not in (2, 6, 12):
+        raise InputError(f"initial guess must be (N, 2), (N, 6) or (N, 12) with N = {n}, "
+                         f"got {g.shape}")
+    w = np.zeros((n, 12))
+    if g.shape[1] == 2:
+        w[:, 0], w[:, 6] = g[:, 0], g[:, 1]
+    elif g.shape[1] == 6:
+        w[:, icgn.FIRST_ORDER_INDEX] = g
+    else:
+        w[:] = g
+    return w
+
+
+def _grid_neighbours8(grid_shape: tuple[int, int]) -> np.ndarray:
+    rows, cols = grid_shape
+    idx = np.arange(rows * cols).reshape(rows, cols)
+    pad = np.full((rows + 2, cols + 2), -1, dtype=np.int64)
+    pad[1:-1, 1:-1] = idx
+    nb = [pad[1 + dr:1 + dr + rows, 1 + dc:1 + dc + cols].ravel()
+          for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc]
+    return np.column_stack(nb)
+
+
+def _csr_to_dense(csr: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    indptr, indices = csr
+    counts = np.diff(indptr)
+    k = int(counts.max()) if counts.size else 0
+    out = np.full((len(counts), max(k, 1)), -1, dtype=np.int64)
+    for j in range(k):
+        has = counts > j
+        out[has, j] = indices[indptr[:-1][has] + j]
+    return out
+
+
+def _outliers(points: np.ndarray, total: np.ndarray, good: np.ndarray, nb: np.ndarray,
+              threshold: float, eps: float) -> np.ndarray:
+    """Normalised median test (Westerweel & Scarano 2005) on u and v over the neighbours.
+
+    Each neighbour predicts the point's displacement from its own warp (displacement plus
+    gradient times the distance), so a strain gradient or a one-sided neighbourhood at an
+    edge does not look like an outlier.
+    """
+    ok = (nb >= 0) & good[nb.clip(0)]
+    j = nb.clip(0)
+    out = np.zeros(len(points), dtype=bool)
+    enough = ok.sum(axis=1) >= 3
+    dx = points[:, None, 0] - points[j, 0]
+    dy = points[:, None, 1] - points[j, 1]
+    for base in (0, 6):
+        d = total[:, base]
+        pred = total[j, base] + total[j, base + 1] * dx + total[j, base + 2] * dy
+        med = _row_median(pred, ok)
+        mad = _row_median(np.abs(pred - med[:, None]), ok)
+        with np.errstate(all="ignore"):
+            resid = np.abs(d - med) / (mad + eps)
+        out |= good & enough & (resid > threshold)
+    return out
+
+
+def _row_median(values: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Median of each row over the entries where ``ok`` (NaN for rows without any).
+
+    A sort with the masked entries pushed to the end: several times faster than nanmedian.
+    """
+    v = np.sort(np.where(ok, values, np.inf), axis=1)
+    n = ok.sum(axis=1)
+    lo = np.clip((n - 1) // 2, 0, v.shape[1] - 1)[:, None]
+    hi = np.clip(n // 2, 0, v.shape[1] - 1)[:, None]
+    med = 0.5 * (np.take_along_axis(v, lo, 1) + np.take_along_axis(v, hi, 1))[:, 0]
+    return np.where(n > 0, med, np.nan)
+
+
+def match_points(reference: np.ndarray, target: np.ndarray, points: np.ndarray, *,
+                 settings: TrackerSettings | None = None,
+                 initial_warp: np.ndarray | None = None,
+                 initial_displacement: np.ndarray | None = None,
+                 grid_shape: tuple[int, int] | None = None,
+                 valid: np.ndarray | None = None) -> TrackResult:
+    """One-shot matching of ``points`` from ``reference`` into ``target`` (e.g. left -> right).
+
+    ``initial_warp`` (N, 6 | 12) or ``initial_displacement`` (N, 2) at the points start
+    IC-GN; without either, seeds are searched. Failed points are re-grown from good neighbours.
+    """
+    if initial_warp is not None and initial_displacement is not None:
+        raise InputError("give initial_warp or initial_displacement, not both")
+    guess = initial_warp if initial_warp is not None else initial_displacement
+    tracker = Tracker(settings or TrackerSettings())
+    tracker.set_reference(reference, points, grid_shape=grid_shape, valid=valid,
+                          initial_guess=guess)
+    return tracker.track(target)

@@ -1,0 +1,351 @@
+"""Triangulation of stereo pairs, the specimen frame and 3D displacement.
+
+Everything here is vectorised over the N points (no Python loop per point) and NaN-safe: a
+point with a NaN coordinate in either image comes out as NaN. 3D points are metres in the
+left optical frame; the ``specimen`` frame of ../shared/INTERFACE.md is a rigid transform
+applied at the end (``specimen_frame`` / ``to_frame``).
+
+Triangulation is the linear DLT on normalised (undistorted) coordinates, refined by a few
+Gauss-Newton steps on the reprojection error in ideal pixels of both cameras. That is the
+maximum-likelihood two-view estimate under isotropic pixel noise, like Hartley-Sturm's optimal
+method, but written as a batched 3x3 solve so it stays one numpy expression for all points.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stereo_dic.core.camera import StereoRig
+from stereo_dic.errors import InputError
+
+OUTPUT_FRAMES = ("specimen", "left_camera_optical_frame")
+_GN_STEPS = 5
+
+
+def _as_points(a, name: str) -> np.ndarray:
+    pts = np.asarray(a, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise InputError(f"{name} must be an (N, 2) array of pixels, got shape {pts.shape}")
+    return pts
+
+
+def _normalised(camera, pixels: np.ndarray, undistorted: bool) -> np.ndarray:
+    """Pixels -> ideal normalised coordinates (x/z, y/z); NaN rows stay NaN."""
+    out = np.full(pixels.shape, np.nan)
+    ok = np.all(np.isfinite(pixels), axis=1)
+    if not ok.any():
+        return out
+    if undistorted:
+        Kinv = np.linalg.inv(camera.K)
+        h = np.c_[pixels[ok], np.ones(int(ok.sum()))] @ Kinv.T
+        out[ok] = h[:, :2] / h[:, 2:]
+    else:
+        out[ok] = camera.undistort_normalized(pixels[ok])
+    return out
+
+
+def _ideal_pixels(camera, normalised: np.ndarray) -> np.ndarray:
+    return normalised @ camera.K[:2, :2].T + camera.K[:2, 2]
+
+
+def _dlt(nl: np.ndarray, nr: np.ndarray, R: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Linear triangulation with P_left = [I|0], P_right = [R|T] in normalised coordinates.
+
+    The inhomogeneous form (X_h = (X, 1)) solved by batched 3 x 3 normal equations: the same
+    estimate as the SVD form for points at finite distance, and ~10 times faster than a
+    batched SVD; the Gauss-Newton refinement makes the final result optimal anyway.
+    """
+    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    P2 = np.hstack([R, T.reshape(3, 1)])
+    A = np.stack([
+        nl[:, :1] * P1[2] - P1[0], nl[:, 1:] * P1[2] - P1[1],
+        nr[:, :1] * P2[2] - P2[0], nr[:, 1:] * P2[2] - P2[1],
+    ], axis=1)
+    M, b = A[:, :, :3], -A[:, :, 3]
+    MtM = np.einsum("nki,nkj->nij", M, M)
+    Mtb = np.einsum("nki,nk->ni", M, b)
+    with np.errstate(all="ignore"):
+        det = np.linalg.det(MtM)
+        ok = np.abs(det) > 1e-30
+        X = np.full((len(nl), 3), np.nan)
+        X[ok] = np.linalg.solve(MtM[ok], Mtb[ok][..., None])[..., 0]
+    return X
+
+
+def _project_with_jacobian(X: np.ndarray, K: np.ndarray):
+    """Ideal pixels of camera-frame points and d(pixel)/dX, both batched."""
+    z = X[:, 2]
+    n = X[:, :2] / z[:, None]
+    J = np.zeros((len(X), 2, 3))
+    J[:, 0, 0] = 1.0 / z
+    J[:, 1, 1] = 1.0 / z
+    J[:, 0, 2] = -n[:, 0] / z
+    J[:, 1, 2] = -n[:, 1] / z
+    K2 = K[:2, :2]
+    return n @ K2.T + K[:2, 2], K2 @ J
+
+
+def _refine(X: np.ndarray, pl: np.ndarray, pr: np.ndarray, rig: StereoRig) -> np.ndarray:
+    """Gauss-Newton on the summed squared reprojection error of both cameras (ideal pixels)."""
+    R, T = rig.R, rig.T
+    Kl, Kr = rig.left.K, rig.right.K
+    for _ in range(_GN_STEPS):
+        ql, Jl = _project_with_jacobian(X, Kl)
+        qr, Jr = _project_with_jacobian(X @ R.T + T, Kr)
+        J = np.concatenate([Jl, Jr @ R], axis=1)  # (N, 4, 3)
+        r = np.concatenate([ql - pl, qr - pr], axis=1)  # (N, 4)
+        H = np.einsum("nki,nkj->nij", J, J)
+        g = np.einsum("nki,nk->ni", J, r)
+        step = np.linalg.solve(H, -g[..., None])[..., 0]
+        X = X + step
+        if np.nanmax(np.abs(step), initial=0.0) < 1e-12:
+            break
+    return X
+
+
+def _reprojection_error(X, pl, pr, rig: StereoRig) -> np.ndarray:
+    ql, _ = _project_with_jacobian(X, rig.left.K)
+    qr, _ = _project_with_jacobian(X @ rig.R.T + rig.T, rig.right.K)
+    return np.sqrt(0.5 * (np.sum((ql - pl) ** 2, axis=1) + np.sum((qr - pr) ** 2, axis=1)))
+
+
+def triangulate(rig: StereoRig, left_px, right_px, *,
+                undistorted: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """3D points from matched pixels of both cameras.
+
+    ``left_px``, ``right_px`` are (N, 2) pixel positions as the cameras saw them (distorted;
+    pass ``undistorted=True`` for ideal pixels). Returns ``xyz`` (N, 3) in metres in the left
+    optical frame and the RMS reprojection error per point over both cameras (ideal pixels).
+    Rows with a NaN in either input, or that triangulate behind a camera, are NaN.
+    """
+    left_px = _as_points(left_px, "left_px")
+    right_px = _as_points(right_px, "right_px")
+    if len(left_px) != len(right_px):
+        raise InputError(f"left and right point counts differ ({len(left_px)} vs "
+                         f"{len(right_px)}); pass the same points of interest to both")
+    return _triangulate_normalised(rig, _normalised(rig.left, left_px, undistorted),
+                                   _normalised(rig.right, right_px, undistorted))
+
+
+def _triangulate_normalised(rig: StereoRig, nl: np.ndarray, nr: np.ndarray
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """``triangulate`` from ideal normalised coordinates (the undistortion is the costly
+    part, ~2 us per point: callers that also need epipolar distances do it once)."""
+    n = len(nl)
+    xyz = np.full((n, 3), np.nan)
+    err = np.full(n, np.nan)
+    ok = np.all(np.isfinite(nl), axis=1) & np.all(np.isfinite(nr), axis=1)
+    if not ok.any():
+        return xyz, err
+    pl = _ideal_pixels(rig.left, nl[ok])
+    pr = _ideal_pixels(rig.right, nr[ok])
+    X = _dlt(nl[ok], nr[ok], rig.R, rig.T)
+    good = np.all(np.isfinite(X), axis=1) & (X[:, 2] > 0)
+    Xg = _refine(X[good], pl[good], pr[good], rig)
+    in_front = (Xg[:, 2] > 0) & ((Xg @ rig.R[2] + rig.T[2]) > 0)
+    Xg[~in_front] = np.nan
+    X[good] = Xg
+    X[~good] = np.nan
+    xyz[ok] = X
+    err[ok] = _reprojection_error(X, pl, pr, rig)
+    return xyz, err
+
+
+def epipolar_distance(rig: StereoRig, left_px, right_px, *, undistorted: bool = False,
+                      signed: bool = False) -> np.ndarray:
+    """Symmetric distance (pixels) of each pair to the other's epipolar line.
+
+    The mean of the right point's distance to the left point's epipolar line and vice versa,
+    in ideal (undistorted) pixels. ``signed=True`` keeps the sign of x_r^T F x_l, which lets
+    a caller tell a systematic shift (a moved camera) from random matching noise.
+    """
+    left_px = _as_points(left_px, "left_px")
+    right_px = _as_points(right_px, "right_px")
+    return _epipolar_normalised(rig, _normalised(rig.left, left_px, undistorted),
+                                _normalised(rig.right, right_px, undistorted), signed)
+
+
+def _epipolar_normalised(rig: StereoRig, nl: np.ndarray, nr: np.ndarray,
+                         signed: bool) -> np.ndarray:
+    hl = np.c_[_ideal_pixels(rig.left, nl), np.ones(len(nl))]
+    hr = np.c_[_ideal_pixels(rig.right, nr), np.ones(len(nr))]
+    F = rig.fundamental_matrix()
+    line_r = hl @ F.T  # epipolar lines in the right image
+    line_l = hr @ F  # epipolar lines in the left image
+    algebraic = np.sum(hr * line_r, axis=1)
+    d = 0.5 * algebraic * (1.0 / np.hypot(line_r[:, 0], line_r[:, 1])
+                           + 1.0 / np.hypot(line_l[:, 0], line_l[:, 1]))
+    return d if signed else np.abs(d)
+
+
+def specimen_frame(xyz_ref, valid=None, *,
+                   left_x_axis=(1.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """The ``specimen`` frame of the reference points: rotation ``R`` and ``origin``.
+
+    The origin is the centroid of the valid reference points, z the normal of their
+    least-squares plane pointing towards the cameras (the left camera centre, the origin of
+    the left optical frame), x the left image's x axis projected onto that plane, y = z x x.
+    ``R`` has the specimen axes as rows (in left optical coordinates), so a point maps as
+    ``R @ (X - origin)`` (see ``to_frame``).
+    """
+    pts = np.asarray(xyz_ref, dtype=np.float64).reshape(-1, 3)
+    mask = np.all(np.isfinite(pts), axis=1)
+    if valid is not None:
+        mask &= np.asarray(valid, dtype=bool).ravel()
+    if mask.sum() < 3:
+        raise InputError(f"the specimen frame needs at least 3 valid reference points, got "
+                         f"{int(mask.sum())}; check the stereo match of the reference pair")
+    p = pts[mask]
+    origin = p.mean(axis=0)
+    _, s, vh = np.linalg.svd(p - origin, full_matrices=False)
+    if s[1] <= 1e-9 * max(s[0], 1e-300):
+        raise InputError("the valid reference points are collinear; no specimen plane exists")
+    z = vh[2]
+    if np.dot(z, -origin) < 0:  # point towards the cameras
+        z = -z
+    x_hint = np.asarray(left_x_axis, dtype=np.float64)
+    x = x_hint - np.dot(x_hint, z) * z
+    if np.linalg.norm(x) < 1e-6:
+        raise InputError("left_x_axis is perpendicular to the specimen plane; pass another axis")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.vstack([x, y, z]), origin
+
+
+def to_frame(xyz, R, origin) -> np.ndarray:
+    """Points (N, 3) in the left optical frame -> the frame of (R, origin)."""
+    return (np.asarray(xyz, dtype=np.float64) - np.asarray(origin)) @ np.asarray(R).T
+
+
+@dataclass(frozen=True)
+class PointsResult:
+    """One stereo pair's 3D result; every array is flat (N,) or (N, 3), NaN where not valid."""
+
+    xyz: np.ndarray
+    dxyz: np.ndarray
+    zncc: np.ndarray
+    valid: np.ndarray
+    reprojection_error: np.ndarray
+    epipolar_distance: np.ndarray  # signed, pixels
+    epipolar_rms_px: float
+    frame: str
+
+    @property
+    def valid_fraction(self) -> float:
+        return float(np.mean(self.valid)) if self.valid.size else 0.0
+
+
+class StereoReconstructor:
+    """Holds the reference state and turns each tracked stereo pair into 3D displacement.
+
+    ``max_reprojection_px`` rejects pairs whose rays miss each other by more than that (a bad
+    match or a moved camera); ``None`` keeps every triangulated pair.
+    """
+
+    def __init__(self, rig: StereoRig, *, output_frame: str = "specimen",
+                 max_reprojection_px: float | None = 2.0,
+                 left_x_axis=(1.0, 0.0, 0.0)) -> None:
+        if output_frame not in OUTPUT_FRAMES:
+            raise InputError(f"output_frame must be one of {OUTPUT_FRAMES}, got {output_frame!r}")
+        self.rig = rig
+        self.output_frame = output_frame
+        self.max_reprojection_px = max_reprojection_px
+        self.left_x_axis = left_x_axis
+        self.xyz_ref: np.ndarray | None = None
+        self.valid_ref: np.ndarray | None = None
+        self.frame_R = np.eye(3)
+        self.frame_origin = np.zeros(3)
+        self._left_turn = np.eye(3)  # reference left frame -> current (self-recalibration)
+        self.recalibrated: str | None = None
+
+    @property
+    def has_reference(self) -> bool:
+        return self.xyz_ref is not None
+
+    def correct_camera_motion(self, side: str, rotation) -> None:
+        """Self-recalibration: one camera turned about its centre by ``rotation`` (its old
+        optical frame -> its new one, e.g. ``rig_health.CameraMotion.rotation``).
+
+        The reference state stays; later pairs are triangulated with the corrected rig and
+        expressed in the reference's frame. Reported in ``recalibrated``; use only when the
+        rig monitor says exactly one camera moved.
+        """
+        Rd = np.asarray(rotation, dtype=np.float64).reshape(3, 3)
+        cam = getattr(self.rig, side)
+        moved = cam.with_pose(Rd @ cam.R, Rd @ cam.t)
+        if side == "left":
+            self.rig = StereoRig(moved, self.rig.right)
+            self._left_turn = Rd @ self._left_turn
+        elif side == "right":
+            self.rig = StereoRig(self.rig.left, moved)
+        else:
+            raise InputError(f"side must be 'left' or 'right', got {side!r}")
+        self.recalibrated = side
+
+    def _triangulate(self, left_px, right_px, valid):
+        """xyz, reprojection error, ok and the signed epipolar distances (one undistortion
+        per camera for both)."""
+        if len(left_px) != len(right_px):
+            raise InputError(f"left and right point counts differ ({len(left_px)} vs "
+                             f"{len(right_px)}); pass the same points of interest to both")
+        nl = _normalised(self.rig.left, left_px, False)
+        nr = _normalised(self.rig.right, _as_points(right_px, "right_px"), False)
+        xyz, err = _triangulate_normalised(self.rig, nl, nr)
+        epi = _epipolar_normalised(self.rig, nl, nr, True)
+        xyz = xyz @ self._left_turn  # current left frame -> the reference's (R^T x, rows)
+        ok = np.asarray(valid, dtype=bool).ravel() & np.all(np.isfinite(xyz), axis=1)
+        if self.max_reprojection_px is not None:
+            ok &= err <= self.max_reprojection_px
+        return xyz, err, ok, epi
+
+    def set_reference(self, left_px, right_px, valid=None, zncc_left=None,
+                      zncc_right=None) -> PointsResult:
+        """Triangulate the reference pair; fixes the specimen frame; returns its result."""
+        left_px = _as_points(left_px, "left_px")
+        if valid is None:
+            valid = np.ones(len(left_px), dtype=bool)
+        xyz, err, ok, epi = self._triangulate(left_px, right_px, valid)
+        if self.output_frame == "specimen":
+            self.frame_R, self.frame_origin = specimen_frame(xyz, ok,
+                                                             left_x_axis=self.left_x_axis)
+        xyz[~ok] = np.nan
+        self.xyz_ref, self.valid_ref = xyz, ok
+        return self._result(xyz, err, ok, epi, zncc_left, zncc_right)
+
+    def update(self, left_px, right_px, valid=None, zncc_left=None,
+               zncc_right=None) -> PointsResult:
+        """3D position and displacement from the reference for the current tracked pair."""
+        if self.xyz_ref is None:
+            raise InputError("no reference state: call set_reference with the first pair first")
+        left_px = _as_points(left_px, "left_px")
+        if len(left_px) != len(self.xyz_ref):
+            raise InputError(f"{len(left_px)} points but the reference has "
+                             f"{len(self.xyz_ref)}; the point grid must not change")
+        if valid is None:
+            valid = np.ones(len(left_px), dtype=bool)
+        xyz, err, ok, epi = self._triangulate(left_px, right_px, valid)
+        ok &= self.valid_ref
+        return self._result(xyz, err, ok, epi, zncc_left, zncc_right)
+
+    def _result(self, xyz, err, ok, epi, zncc_left, zncc_right) -> PointsResult:
+        n = len(xyz)
+        dxyz = xyz - self.xyz_ref if self.xyz_ref is not None else np.zeros((n, 3))
+        if self.output_frame == "specimen":
+            xyz = to_frame(xyz, self.frame_R, self.frame_origin)
+            dxyz = dxyz @ self.frame_R.T
+        zncc = _lower_zncc(zncc_left, zncc_right, n)
+        xyz = np.where(ok[:, None], xyz, np.nan)
+        dxyz = np.where(ok[:, None], dxyz, np.nan)
+        epi = np.where(ok, epi, np.nan)
+        err = np.where(ok, err, np.nan)
+        zncc = np.where(ok, zncc, np.nan)
+        rms = float(np.sqrt(np.mean(epi[ok] ** 2))) if ok.any() else float("nan")
+        return PointsResult(xyz, dxyz, zncc, ok, err, epi, rms, self.output_frame)
+
+
+def _lower_zncc(zl, zr, n: int) -> np.ndarray:
+    if zl is None and zr is None:
+        return np.full(n, np.nan)
+    parts = [np.asarray(z, dtype=np.float64).ravel() for z in (zl, zr) if z is not None]
+    return np.minimum.reduce(parts) if len(parts) > 1 else parts[0]

@@ -1,0 +1,167 @@
+"""calibration_node: collects stereo views of a target live and calibrates the pair.
+
+Subscribes ``left/image_raw`` and ``right/image_raw`` (sensor-data QoS, synchronised by stamp
+within ``sync_slop``), offers each pair to the core ``Calibrator`` (which keeps a view only if it
+adds coverage) and publishes ``calibration/overlay`` (rgb8: the detected target points and the
+coverage). Services (std_srvs/Trigger): ``~/calibrate`` (run the calibration, publish the
+result), ``~/save`` (write left.yaml, right.yaml, report.json to ``output_dir``), ``~/reset``
+(forget the views). Publishes ``left/camera_info`` and ``right/camera_info`` transient local:
+at start from ``calibration_dir`` if it holds a saved calibration, then after each calibrate.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+from sensor_msgs.msg import CameraInfo, Image
+from std_srvs.srv import Trigger
+
+from stereo_dic.core.calibration import CalibrationSettings, Calibrator
+from stereo_dic.core.targets import TargetSpec
+from stereo_dic.errors import StereoDicError
+from stereo_dic.nodes.common import LATCHED_QOS, RESULT_QOS, SENSOR_QOS, DicNode, spin
+from stereo_dic.nodes.parameters import ParamSpec
+from stereo_dic.ros.image import array_to_image, image_to_gray, stamp_to_ns
+from stereo_dic.ros.sync import StereoSynchronizer
+
+TARGET_KINDS = ("chessboard", "charuco", "circles", "acircles")
+
+
+def parameter_specs() -> list[ParamSpec]:
+    d = CalibrationSettings()
+    return [
+        ParamSpec("target", "chessboard", "calibration target kind", choices=TARGET_KINDS,
+                  read_only=True),
+        ParamSpec("rows", 7, "target rows (inner corners / squares / circles)", 2, 200,
+                  read_only=True),
+        ParamSpec("cols", 9, "target columns", 2, 200, read_only=True),
+        ParamSpec("square", 0.01, "square or circle spacing (m)", 1e-6, 10.0, read_only=True),
+        ParamSpec("marker", 0.0, "ArUco marker side (m), ChArUco only", 0.0, 10.0,
+                  read_only=True),
+        ParamSpec("dictionary", "DICT_5X5_100", "ArUco dictionary, ChArUco only", read_only=True),
+        ParamSpec("distortion_model", d.distortion_model, "lens distortion model",
+                  choices=("plumb_bob", "rational_polynomial"), read_only=True),
+        ParamSpec("min_views", d.min_views, "views needed before ~/calibrate", 3, 1000,
+                  read_only=True),
+        ParamSpec("calibration_dir", "", "saved calibration to publish at start", read_only=True),
+        ParamSpec("output_dir", "calibration", "where ~/save writes left.yaml, right.yaml and "
+                  "report.json"),
+        ParamSpec("sync_slop", 0.0, "largest stamp difference (s) of a left/right pair",
+                  0.0, 1.0, read_only=True),
+        ParamSpec("every_nth", 1, "offer only every n-th pair to the detector (CPU)", 1, 1000),
+    ]
+
+
+class CalibrationNode(DicNode):
+    """Image pairs in, overlay and camera_info out; services drive the calibration."""
+
+    def __init__(self, *, name: str = "calibration_node", **node_kwargs) -> None:
+        super().__init__(name, parameter_specs(), **node_kwargs)
+        p = self.params
+        target = TargetSpec(p["target"], p["rows"], p["cols"], p["square"],
+                            p["marker"] or None, p["dictionary"])
+        self.calibrator = Calibrator(target, distortion_model=p["distortion_model"],
+                                     min_views=p["min_views"])
+        self.calibration = None
+        self.infos: tuple[CameraInfo, CameraInfo] | None = None
+        self._pairs_seen = 0
+        self.last_view = None
+        self.sync = StereoSynchronizer(self.on_pair, slop_s=p["sync_slop"])
+        self.add_input("left/image_raw", Image, self.sync.add_left, SENSOR_QOS)
+        self.add_input("right/image_raw", Image, self.sync.add_right, SENSOR_QOS)
+        self.add_output("calibration/overlay", Image, RESULT_QOS)
+        self.add_output("left/camera_info", CameraInfo, LATCHED_QOS)
+        self.add_output("right/camera_info", CameraInfo, LATCHED_QOS)
+        self.create_service(Trigger, "~/calibrate", self._service(self.calibrate))
+        self.create_service(Trigger, "~/save", self._service(self.save))
+        self.create_service(Trigger, "~/reset", self._service(self.reset))
+        if p["calibration_dir"] and Path(p["calibration_dir"], "left.yaml").exists():
+            from stereo_dic.ros.camera_info import load_calibration_dir
+            self._publish_rig(load_calibration_dir(p["calibration_dir"]))
+
+    # ------------------------------------------------------------------ views
+    def on_pair(self, left: Image, right: Image) -> None:
+        self._pairs_seen += 1
+        if (self._pairs_seen - 1) % self.params["every_nth"]:
+            return
+        try:
+            self._offer(left, right)
+        except StereoDicError as exc:
+            self.reject(f"calibration view: {exc}")
+
+    def _offer(self, left: Image, right: Image) -> None:
+        gl, gr = image_to_gray(left), image_to_gray(right)
+        stamp = left.header.stamp
+        view = self.calibrator.add_view(gl, gr, label=f"{stamp.sec}.{stamp.nanosec:09d}")
+        self.last_view = view
+        self.get_logger().info(f"{view.label}: {view.reason}", throttle_duration_sec=1.0)
+        cov = view.coverage
+        self.health.frame_done(processing_s=0.0, warnings=[] if view.accepted else [view.reason])
+        status = (f"views {len(self.calibrator.views)}", "kept" if view.accepted else "not kept")
+        overlay = overlay_image(gl, gr, view.corners_left, view.corners_right, cov.to_dict(),
+                                status=status)
+        self.emit("calibration/overlay", array_to_image(
+            overlay, "rgb8", stamp_ns=stamp_to_ns(stamp), frame_id=left.header.frame_id))
+
+    # ------------------------------------------------------------------ services
+    def _service(self, action):
+        def handler(request, response):
+            try:
+                response.message = action()
+                response.success = True
+            except StereoDicError as exc:
+                response.success, response.message = False, str(exc)
+            return response
+        return handler
+
+    def calibrate(self) -> str:
+        self.calibration = self.calibrator.calibrate()
+        self._publish_rig(self.calibration.rig)
+        rms = self.calibration.report.get("rms_px", {})
+        return f"calibrated from {len(self.calibrator.views)} views; rms_px {rms}"
+
+    def save(self) -> str:
+        if self.calibration is None:
+            raise StereoDicError("nothing to save: call ~/calibrate first")
+        out = self.params["output_dir"]
+        self.calibration.save(out)
+        return f"saved left.yaml, right.yaml and report.json in {out}"
+
+    def reset(self) -> str:
+        self.calibrator.reset()
+        return "views cleared"
+
+    def _publish_rig(self, rig) -> None:
+        from stereo_dic.ros.camera_info import stereo_camera_infos
+        left, right = stereo_camera_infos(rig)
+        self.infos = (left, right)
+        now = self.get_clock().now().to_msg()
+        for side, msg in (("left", left), ("right", right)):
+            msg.header.stamp = now
+            self.emit(f"{side}/camera_info", msg)
+
+
+def overlay_image(left: np.ndarray, right: np.ndarray, corners_left, corners_right,
+                  coverage: dict, *, status: tuple[str, ...] = ()) -> np.ndarray:
+    """Side-by-side rgb8 picture: left and right with their detected target points, and one
+    panel of coverage bars and ``status`` lines (``report.overlay.render_target_overlay``)."""
+    from stereo_dic.report.overlay import render_target_overlay
+    bars = {k: coverage.get(k, 0.0) for k in ("x", "y", "size", "skew")}
+    w_left, w_right = left.shape[1], right.shape[1]
+    lo = render_target_overlay(left, corners_left, bars, status=status)
+    ro = render_target_overlay(right, corners_right, bars)
+    if lo.shape[0] != ro.shape[0]:  # cameras of different heights: pad the shorter one
+        h = max(lo.shape[0], ro.shape[0])
+        lo, ro = (cv2.copyMakeBorder(x, 0, h - x.shape[0], 0, 0, cv2.BORDER_CONSTANT)
+                  for x in (lo, ro))
+    bgr = np.hstack([lo[:, :w_left], ro[:, :w_right], lo[:, w_left:]])
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def main(args: list[str] | None = None) -> None:
+    spin(lambda: CalibrationNode(), args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,197 @@
+"""The node graph: which nodes, with which names and fixed parameters, and how to start it.
+
+``stereo_graph`` / ``mono_graph`` describe the graph as ``NodeSpec`` rows. The same rows are
+started three ways: in-process on a local bus by the offline driver (``offline.OfflineGraph``),
+composed in one process with one executor (``run_composed``), or one process per node
+(``run_processes``), which is also what ``launch/stereo_dic.launch.py`` does with launch_ros.
+"""
+from __future__ import annotations
+
+import importlib
+import os
+import subprocess
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from stereo_dic.nodes.common import NAMESPACE
+from stereo_dic.nodes.parameters import load_params_file, overrides_for
+
+NODE_CLASSES = {
+    "tracker": ("stereo_dic.nodes.tracker_node", "TrackerNode"),
+    "stereo": ("stereo_dic.nodes.stereo_node", "StereoNode"),
+    "strain": ("stereo_dic.nodes.strain_node", "StrainNode"),
+    "calibration": ("stereo_dic.nodes.calibration_node", "CalibrationNode"),
+}
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One node of the graph: its kind, its name and the parameters the graph fixes."""
+
+    kind: str
+    name: str
+    params: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def module(self) -> str:
+        return NODE_CLASSES[self.kind][0]
+
+
+def tracker_names(camera: str, tiles: int) -> list[str]:
+    base = f"{camera}_tracker"
+    return [base] if tiles == 1 else [f"{base}_{i}" for i in range(tiles)]
+
+
+OVERLAYS_OFF = {"overlay.rate_hz": 0.0}
+
+
+def stereo_graph(*, tiles: int = 1, calibration_dir: str | None = None,
+                 with_calibration_node: bool = False, overlays: bool = True) -> list[NodeSpec]:
+    """Trackers (``tiles`` per camera), stereo and strain nodes, optionally calibration.
+
+    ``overlays=False`` switches the live overlays off whatever the params-file says
+    (``process`` without ``--overlays``)."""
+    off = {} if overlays else OVERLAYS_OFF
+    specs = []
+    for camera in ("left", "right"):
+        for i, name in enumerate(tracker_names(camera, tiles)):
+            specs.append(NodeSpec("tracker", name, {"camera": camera, "tile_index": i,
+                                                    "tile_count": tiles, **off}))
+    stereo = {"tile_count": tiles, **off}
+    if calibration_dir:
+        stereo["calibration_dir"] = str(calibration_dir)
+    specs.append(NodeSpec("stereo", "stereo_node", stereo))
+    specs.append(NodeSpec("strain", "strain_node", {"mode": "3d"}))
+    if with_calibration_node:
+        specs.append(NodeSpec("calibration", "calibration_node", {}))
+    return specs
+
+
+def mono_graph(*, scale: float = 1.0, tiles: int = 1, overlays: bool = True) -> list[NodeSpec]:
+    """2D DIC: the left tracker(s) and the strain node in 2D mode."""
+    off = {} if overlays else OVERLAYS_OFF
+    specs = [NodeSpec("tracker", name, {"camera": "left", "tile_index": i, "tile_count": tiles,
+                                        **off})
+             for i, name in enumerate(tracker_names("left", tiles))]
+    if tiles != 1:
+        from stereo_dic.errors import InputError
+        raise InputError("a one-camera (2D) job runs one tracker; use --tiles 1")
+    specs.append(NodeSpec("strain", "strain_node", {"mode": "2d", "scale": float(scale)}))
+    return specs
+
+
+def node_class(kind: str):
+    module, cls = NODE_CLASSES[kind]
+    return getattr(importlib.import_module(module), cls)
+
+
+def create_nodes(specs: Sequence[NodeSpec], *, context=None, params_file: str | None = None,
+                 namespace: str = NAMESPACE, extra: Mapping[str, Mapping] | None = None) -> list:
+    """Instantiate the node objects of ``specs`` (params-file values, then the graph's own)."""
+    params = load_params_file(params_file)
+    nodes = []
+    for spec in specs:
+        fixed = dict((extra or {}).get(spec.name, {}))
+        overrides = overrides_for(params, spec.name, namespace, {**fixed, **spec.params})
+        nodes.append(node_class(spec.kind)(name=spec.name, namespace=namespace, context=context,
+                                           parameter_overrides=overrides,
+                                           use_global_arguments=False))
+    return nodes
+
+
+def run_composed(specs: Sequence[NodeSpec], *, params_file: str | None = None,
+                 namespace: str = NAMESPACE) -> None:
+    """All nodes in this process on one executor, until Ctrl-C."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+    rclpy.init()
+    nodes = []
+    try:
+        nodes = create_nodes(specs, params_file=params_file, namespace=namespace)
+        executor = SingleThreadedExecutor()
+        for node in nodes:
+            executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        for node in nodes:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def process_command(spec: NodeSpec, *, params_file: str | None = None,
+                    namespace: str = NAMESPACE) -> list[str]:
+    """The command line that runs one node as its own process (``python -m module``)."""
+    cmd = [sys.executable, "-m", spec.module, "--ros-args", "-r", f"__node:={spec.name}",
+           "-r", f"__ns:={namespace}"]
+    if params_file:
+        cmd += ["--params-file", str(Path(params_file).resolve())]
+    for key, value in spec.params.items():
+        cmd += ["-p", f"{key}:={_param_text(value)}"]
+    return cmd
+
+
+def _param_text(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return value if value else "''"
+    return repr(value)
+
+
+def start_processes(specs: Sequence[NodeSpec], *, params_file: str | None = None,
+                    namespace: str = NAMESPACE, env: Mapping[str, str] | None = None,
+                    stdout=None, stderr=None) -> list[subprocess.Popen]:
+    """One child process per node; the caller waits for or terminates them."""
+    child_env = dict(os.environ if env is None else env)
+    return [subprocess.Popen(process_command(s, params_file=params_file, namespace=namespace),
+                             env=child_env, stdout=stdout, stderr=stderr) for s in specs]
+
+
+def stop_processes(procs: Sequence[subprocess.Popen], timeout: float = 10.0) -> None:
+    """SIGINT each child (a clean rclpy shutdown), then SIGTERM (SIGINT is ignored by children
+    of a non-interactive shell's background job), then kill what is left."""
+    import signal
+    import time
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(sig)
+        deadline = time.monotonic() + timeout / 2
+        while time.monotonic() < deadline and any(p.poll() is None for p in procs):
+            time.sleep(0.05)
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+        p.wait()
+
+
+def run_processes(specs: Sequence[NodeSpec], *, params_file: str | None = None,
+                  namespace: str = NAMESPACE) -> int:
+    """Start one process per node and wait; Ctrl-C (or SIGTERM) stops them all."""
+    import signal
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupt)
+    procs = start_processes(specs, params_file=params_file, namespace=namespace)
+    try:
+        while True:
+            for p in procs:
+                if p.poll() is not None:
+                    raise RuntimeError(f"node process {p.args[2]} exited with {p.returncode}")
+            import time
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        return 0
+    except RuntimeError as exc:
+        print(f"stereo-dic run: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        stop_processes(procs)

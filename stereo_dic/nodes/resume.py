@@ -1,0 +1,335 @@
+"""Resuming an interrupted ``stereo-dic process``: the frames done are kept, the rest is done.
+
+``process`` writes ``OUT/results`` with the sqlite3 storage and a commit per message, and
+``OUT/summary.json`` only at the very end (atomically), so a killed run leaves a readable
+results bag of the frames done and no summary (it does not look complete). It also writes
+``OUT/job.json`` at the start: what was asked (bag, calibration, parameters, tiles, ...).
+
+``process --resume`` (``open_results(..., resume=True)``):
+
+1. refuses when the job differs (another bag, other parameters: that would mix two tests) or
+   when ``summary.json`` says the run is complete;
+2. moves the partial bag aside (``results.interrupted``), opens a new ``results`` and copies
+   into it every message of the frames that were finished - all but the last frame found,
+   which may have been cut in the middle;
+3. runs the graph over the whole input bag again. The node graph is deterministic and every
+   frame's warm start depends on the frame before, so re-tracking the finished frames is what
+   makes the resumed results identical to an uninterrupted run; their outputs are not written
+   twice (the writer drops every message stamped like a finished frame);
+4. when the new bag is closed, removes ``results.interrupted``.
+
+A crash during a resume leaves ``results.interrupted`` untouched, so resuming again starts
+from it. The cost of a resume is the time to re-track the finished frames (the reference
+state of a live node is kept differently: ``stereo_dic.core.state``).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from stereo_dic.errors import BagError, InputError
+
+JOB = "job.json"
+RESULTS = "results"
+INTERRUPTED = "results.interrupted"
+SUMMARY = "summary.json"
+RESULTS_BAG_OPTIONS = dict(storage="sqlite3", crash_safe=True,
+                           latched_suffixes=("camera_info", "seeds", "reference"))
+
+
+def job_description(bag: str | Path, *, calibration_dir: str | None, params_file: str | None,
+                    scale: float, tiles: int, namespace: str,
+                    max_pairs: int | None = None) -> dict[str, Any]:
+    """What a ``process`` run computes from: its inputs and settings, with content hashes of
+    the small files (a changed params file or calibration is another test)."""
+    return {"bag": str(Path(bag).resolve()), "calibration_dir": _folder_digest(calibration_dir),
+            "params_file": _file_digest(params_file), "scale": float(scale), "tiles": int(tiles),
+            "namespace": namespace, "max_pairs": max_pairs}
+
+
+def check_output_dir(out: str | Path, *, resume: bool) -> None:
+    """Before anything runs: a new run needs a fresh folder, a resume an interrupted one."""
+    out = Path(out)
+    has_results = (out / RESULTS).exists() or (out / INTERRUPTED).exists()
+    if (out / SUMMARY).exists():
+        raise InputError(f"{out} already holds a complete run (summary.json); "
+                         + ("nothing to resume" if resume else "choose a new --out folder"))
+    if not resume and has_results:
+        raise InputError(f"{out} already holds results of an interrupted run; resume it with "
+                         "--resume or choose a new --out folder")
+    if resume and not has_results:
+        raise InputError(f"{out} holds no interrupted run to resume (no results bag); "
+                         "run without --resume")
+
+
+def open_results(out: str | Path, job: Mapping[str, Any], *, resume: bool, frame_topic: str):
+    """The writer of ``OUT/results`` for a new run or a resumed one (see the module doc)."""
+    from stereo_dic.ros.bag import BagWriter
+    out = Path(out)
+    check_output_dir(out, resume=resume)
+    out.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        _write_json(out / JOB, dict(job))
+        return BagWriter(out / RESULTS, **RESULTS_BAG_OPTIONS).open()
+    _check_job(out, job)
+    src = out / INTERRUPTED
+    if src.exists():
+        shutil.rmtree(out / RESULTS, ignore_errors=True)  # a resume that was cut short itself
+    else:
+        (out / RESULTS).rename(src)
+    done = finished_frames(src, frame_topic)
+    writer = BagWriter(out / RESULTS, **RESULTS_BAG_OPTIONS).open()
+    try:
+        _copy_frames(src, writer, done)
+    except BaseException:
+        writer.close()
+        shutil.rmtree(out / RESULTS, ignore_errors=True)
+        raise
+    return ResumingWriter(writer, done, src)
+
+
+def finished_frames(results: str | Path, frame_topic: str) -> set[int]:
+    """Stamps of the frames an interrupted results bag holds in full (all but its last)."""
+    from stereo_dic.ros.bag import read_raw
+    try:
+        stamps = sorted({t for _, _, t, _ in read_raw(results, [frame_topic])})
+    except BagError as exc:
+        if "holds no messages" in str(exc):
+            return set()
+        raise BagError(f"the interrupted results cannot be read ({exc}); delete "
+                       f"{results} and run again without --resume") from None
+    return set(stamps[:-1])
+
+
+class ResumingWriter:
+    """A results writer that drops what the interrupted run wrote already."""
+
+    def __init__(self, writer, done: set[int], interrupted: Path) -> None:
+        self.writer = writer
+        self.done = done
+        self.interrupted = interrupted
+        self.skipped = 0
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return self.writer.counts
+
+    def write(self, topic: str, msg: Any, stamp_ns: int) -> None:
+        if int(stamp_ns) in self.done:
+            self.skipped += 1
+            return
+        self.writer.write(topic, msg, stamp_ns)
+
+    def close(self) -> None:
+        self.writer.close()
+        shutil.rmtree(self.interrupted, ignore_errors=True)
+
+
+def _copy_frames(src: Path, writer, done: set[int]) -> None:
+    from stereo_dic.ros.bag import read_raw
+    if not done:
+        return
+    for topic, msgtype, stamp, raw in read_raw(src):
+        if stamp in done:
+            writer.write_raw(topic, msgtype, raw, stamp)
+
+
+def _check_job(out: Path, job: Mapping[str, Any]) -> None:
+    path = out / JOB
+    try:
+        saved = json.loads(path.read_text(encoding="utf8"))
+    except (OSError, ValueError):
+        raise InputError(f"{path} is missing or unreadable, so {out} cannot be resumed safely; "
+                         "run again into a new --out folder") from None
+    now = json.loads(json.dumps(dict(job)))
+    diff = [k for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)]
+    if diff:
+        raise InputError(f"{out} was started with other inputs or settings ("
+                         f"{', '.join(diff)} differ); resume with the original ones or run "
+                         "into a new --out folder")
+
+
+def _file_digest(path: str | Path | None) -> str | None:
+    if not path:
+        return None
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return f"unreadable:{path}"
+
+
+def _folder_digest(folder: str | Path | None) -> str | None:
+    if not folder:
+        return None
+    h = hashlib.sha256()
+    for name in ("left.yaml", "right.yaml"):
+        h.update(name.encode())
+        h.update((_file_digest(Path(folder) / name) or "").encode())
+    return h.hexdigest()
+
+
+def _write_json(path: Path, doc: dict) -> None:
+    tmp = path.with_name(path.name + ".part")
+    with tmp.open("w", encoding="utf8") as f:
+        json.dump(doc, f, indent=1, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    tmp.replace(path)
+
+
+# ---------------------------------------------------------------------- live nodes
+#
+# A node with the parameters ``state_dir`` (a folder; empty = off) and ``resume`` (bool)
+# keeps its reference state in ``state_dir/<node name>`` (``stereo_dic.core.state``):
+#
+#   tracker_node: ``on_start(node)`` at the end of __init__ (resume: take up the saved
+#   reference, else forget it), ``after_reference(node)`` at the end of ``_start`` (save it),
+#   ``after_frame(node)`` at the end of ``_publish`` (the last frame and its warm start).
+#   stereo_node: ``on_stereo_start(node)`` at the end of __init__, ``after_stereo_reference(
+#   node, left_msg, right_msg, pending)`` at the end of ``_try_reference``.
+#
+# Nodes without the two parameters are left alone, so these calls are safe to add anywhere.
+
+def state_dir_of(node) -> Path | None:
+    """``state_dir/<node name>`` when the node keeps its state, else None."""
+    root = node.params.get("state_dir", "") if hasattr(node, "params") else ""
+    return Path(root) / node.get_name() if root else None
+
+
+def _reference_params(node) -> dict[str, Any]:
+    """The parameters a reference depends on (read-only ones: the grid and the matching)."""
+    keep = {}
+    for spec in getattr(node, "specs", ()):
+        if spec.read_only and spec.name not in ("resume", "state_dir"):
+            value = node.params.get(spec.name)
+            keep[spec.name] = list(value) if isinstance(value, tuple) else value
+    return keep
+
+
+def on_start(node) -> bool:
+    """Tracker node start: with ``resume`` take up the saved reference (True when it did)."""
+    from stereo_dic.core import state as st
+    folder = state_dir_of(node)
+    if folder is None:
+        return False
+    if not node.params.get("resume", False):
+        st.clear_state(folder)  # a new test: an old reference must never be taken up later
+        return False
+    saved = st.load_reference_state(folder)
+    st.check_compatible(saved, params=_reference_params(node))
+    restore_tracker(node, saved, st.load_progress(folder, saved))
+    node.get_logger().info(f"resumed the reference of {saved.reference_stamp_ns} from {folder}")
+    return True
+
+
+def restore_tracker(node, saved, progress=None) -> None:
+    """Give a tracker node the saved reference (and warm start), as ``_start`` would."""
+    import numpy as np
+
+    from stereo_dic.core.tracker import Tracker
+    tracker = Tracker(node.settings())
+    tracker.set_reference(saved.left_image, saved.points, grid_shape=saved.grid_shape,
+                          valid=saved.valid, initial_guess=np.zeros((len(saved.points), 2)))
+    if progress is not None and progress.warm_start is not None:
+        tracker._prev = progress.warm_start.copy()  # exactly the guess the old node had
+        tracker.frame_count = max(1, progress.frames_done)
+    node.tracker = tracker
+    node.ids = None if saved.ids is None else saved.ids.astype(np.int64)
+    node.tile_shape = saved.grid_shape
+    node.reference_stamp_ns = saved.reference_stamp_ns
+    node._last_stamp_ns = progress.stamp_ns if progress else saved.reference_stamp_ns
+    node._want_reset = False
+    node._pending_seeds = None
+    node._saved_state = saved
+    node._frames_since_reference = progress.frames_done if progress else 0
+
+
+def after_reference(node) -> None:
+    """Tracker node: save the reference it just took (before its first frame is published)."""
+    from stereo_dic.core import state as st
+    folder = state_dir_of(node)
+    if folder is None or node.tracker is None:
+        return
+    tr = node.tracker
+    node._saved_state = st.save_reference_state(
+        folder, left_image=tr._original_image, points=tr.points, grid_shape=node.tile_shape,
+        valid=tr.inside, reference_stamp_ns=node.reference_stamp_ns, ids=node.ids,
+        params=_reference_params(node))
+    node._frames_since_reference = 0
+
+
+def after_frame(node) -> None:
+    """Tracker node: record the frame just published and the tracker's warm start."""
+    from stereo_dic.core import state as st
+    folder = state_dir_of(node)
+    saved = getattr(node, "_saved_state", None)
+    if folder is None or saved is None or node.tracker is None:
+        return
+    node._frames_since_reference = getattr(node, "_frames_since_reference", 0) + 1
+    st.save_progress(folder, saved, stamp_ns=node._last_stamp_ns,
+                     frames_done=node._frames_since_reference,
+                     warm_start=node.tracker._prev)
+
+
+def on_stereo_start(node) -> bool:
+    """Stereo node start: with ``resume`` take up the saved reference pair."""
+    from stereo_dic.core import state as st
+    folder = state_dir_of(node)
+    if folder is None:
+        return False
+    if not node.params.get("resume", False):
+        st.clear_state(folder)
+        return False
+    saved = st.load_reference_state(folder)
+    if node.rig is not None:
+        st.check_compatible(saved, params=_reference_params(node), rig=node.rig)
+    restore_stereo(node, saved)
+    node.get_logger().info(f"resumed the reference pair {saved.reference_stamp_ns} from "
+                           f"{folder}")
+    return True
+
+
+def restore_stereo(node, saved) -> None:
+    """Give a stereo node the saved reference pair, as ``_try_reference`` would (without
+    matching again: the seeds are the saved ones)."""
+    import numpy as np
+
+    from stereo_dic.nodes import stereo_node as sn
+    if not saved.stereo or saved.rig is None:
+        raise InputError("the saved state holds no stereo reference (seeds and calibration); "
+                         "start without resume")
+    node.rig = saved.rig
+    valid = saved.right_valid.copy()
+    node.reference = sn._Reference(saved.reference_stamp_ns, saved.grid_shape,
+                                   saved.points.copy(), saved.right_points.copy(), valid)
+    node._build_reconstructor()
+    node.monitor = sn._new_monitor(node.params)
+    node._image_stats = {}  # what _try_reference resets after a match (rig-health state)
+    node._pairs_since_stats = 0
+    node._tracks["right"].clear()
+    node.pairs.restart(saved.reference_stamp_ns)
+    node._pending_reference = None
+    node._last_reference_input = None
+    ids = saved.ids if saved.ids is not None else np.arange(len(valid))
+    node._saved_seed_ids = ids
+
+
+def after_stereo_reference(node, left_msg, right_msg, pending) -> None:
+    """Stereo node: save the reference pair, its seeds and the calibration in use."""
+    from stereo_dic.core import state as st
+    from stereo_dic.ros.image import image_to_gray
+    folder = state_dir_of(node)
+    ref = node.reference
+    if folder is None or ref is None:
+        return
+    st.save_reference_state(
+        folder, left_image=image_to_gray(left_msg).copy(),
+        right_image=image_to_gray(right_msg).copy(), points=ref.left_px,
+        grid_shape=ref.grid_shape, valid=ref.valid, reference_stamp_ns=ref.stamp_ns,
+        right_points=ref.right_px, right_valid=ref.valid, ids=pending.get("id"), rig=node.rig,
+        params=_reference_params(node))

@@ -1,0 +1,196 @@
+"""sensor_msgs/Image <-> numpy, and builtin_interfaces/Time <-> integer nanoseconds.
+
+Reading is zero-copy where the layout allows it: the returned array is a strided view of
+``msg.data`` (so it shares memory with the message; copy it if the message will be reused).
+Byte-swapping (``is_bigendian`` on a little-endian host) and debayering make a copy.
+"""
+from __future__ import annotations
+
+import array
+import sys
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from builtin_interfaces.msg import Time
+from sensor_msgs.msg import Image
+
+from stereo_dic.errors import InputError, MessageConversionError
+
+DEFAULT_MAX_PIXELS = 200_000_000
+_NS = 1_000_000_000
+_HOST_BIG_ENDIAN = sys.byteorder == "big"
+
+
+@dataclass(frozen=True)
+class EncodingInfo:
+    """Memory layout of one ROS image encoding."""
+
+    dtype: np.dtype
+    channels: int
+    bayer: str = ""  # OpenCV colour-code stem for a Bayer mosaic, e.g. "BayerBG"
+
+
+def _enc(dtype, channels: int, bayer: str = "") -> EncodingInfo:
+    return EncodingInfo(np.dtype(dtype), channels, bayer)
+
+
+ENCODINGS: dict[str, EncodingInfo] = {
+    "mono8": _enc(np.uint8, 1), "mono16": _enc(np.uint16, 1),
+    "8UC1": _enc(np.uint8, 1), "16UC1": _enc(np.uint16, 1), "32FC1": _enc(np.float32, 1),
+    "bgr8": _enc(np.uint8, 3), "rgb8": _enc(np.uint8, 3),
+    "bgr16": _enc(np.uint16, 3), "rgb16": _enc(np.uint16, 3),
+    "bgra8": _enc(np.uint8, 4), "rgba8": _enc(np.uint8, 4),
+    "8UC3": _enc(np.uint8, 3),
+}
+# OpenCV names a mosaic after its second row's first two pixels (the classic names exist in
+# OpenCV 4 and 5; the RGGB-style aliases only in newer releases)
+_OPENCV_BAYER = {"rggb": "BayerBG", "bggr": "BayerRG", "gbrg": "BayerGR", "grbg": "BayerGB"}
+for _pattern, _stem in _OPENCV_BAYER.items():
+    for _bits, _dt in ((8, np.uint8), (16, np.uint16)):
+        ENCODINGS[f"bayer_{_pattern}{_bits}"] = _enc(_dt, 1, _stem)
+
+_GRAY_CODES = {"bgr": cv2.COLOR_BGR2GRAY, "rgb": cv2.COLOR_RGB2GRAY,
+               "bgra": cv2.COLOR_BGRA2GRAY, "rgba": cv2.COLOR_RGBA2GRAY, "8UC3": cv2.COLOR_BGR2GRAY}
+
+
+def stamp_to_ns(stamp) -> int:
+    """builtin_interfaces/Time (anything with sec, nanosec) -> integer nanoseconds."""
+    return int(stamp.sec) * _NS + int(stamp.nanosec)
+
+
+def ns_to_stamp(ns: int) -> Time:
+    """Integer nanoseconds since the epoch -> builtin_interfaces/Time."""
+    ns = int(ns)
+    sec, nanosec = divmod(ns, _NS)
+    if not 0 <= sec < 2**31:
+        raise InputError(f"time stamp {ns} ns is outside the range of builtin_interfaces/Time")
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def encoding_info(encoding: str) -> EncodingInfo:
+    """Layout of a supported encoding; MessageConversionError names the supported ones."""
+    try:
+        return ENCODINGS[encoding]
+    except KeyError:
+        raise MessageConversionError(
+            f"unsupported image encoding {encoding!r}; supported: {', '.join(ENCODINGS)}"
+        ) from None
+
+
+def _raw_view(msg: Image, max_pixels: int) -> tuple[np.ndarray, EncodingInfo]:
+    """Validate the header against the buffer, then view the pixels without copying."""
+    info = encoding_info(msg.encoding)
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    if h <= 0 or w <= 0:
+        raise MessageConversionError(f"image has zero size ({w}x{h})")
+    if h * w > max_pixels:
+        raise MessageConversionError(
+            f"image of {w}x{h} pixels exceeds the limit of {max_pixels} pixels")
+    pixel_bytes = info.channels * info.dtype.itemsize
+    if step < w * pixel_bytes:
+        raise MessageConversionError(
+            f"image step {step} is smaller than width*channels*bytes = {w * pixel_bytes} "
+            f"for {w} px of {msg.encoding}")
+    try:
+        buf = memoryview(msg.data).cast("B")
+    except (TypeError, ValueError):
+        raise MessageConversionError("image data is not a contiguous byte buffer") from None
+    nbytes = buf.nbytes
+    if nbytes < step * h:
+        raise MessageConversionError(
+            f"image data has {nbytes} bytes, fewer than step*height = {step * h}")
+    dtype = info.dtype
+    if dtype.itemsize > 1:
+        dtype = dtype.newbyteorder(">" if msg.is_bigendian else "<")
+    shape: tuple[int, ...] = (h, w, info.channels)
+    strides: tuple[int, ...] = (step, pixel_bytes, dtype.itemsize)
+    if info.channels == 1:
+        shape, strides = shape[:2], strides[:2]
+    view = np.ndarray(shape, dtype=dtype, buffer=buf, strides=strides)
+    if not dtype.isnative:
+        view = view.astype(dtype.newbyteorder("="))
+    return view, info
+
+
+def image_to_array(msg: Image, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """Image -> (H, W) or (H, W, C) array in the encoding's own channel order.
+
+    Bayer mosaics are debayered to BGR with OpenCV. A view of ``msg.data`` where possible.
+    """
+    view, info = _raw_view(msg, max_pixels)
+    if info.bayer:
+        return _convert(view, getattr(cv2, f"COLOR_{info.bayer}2BGR"), msg.encoding)
+    return view
+
+
+def image_to_gray(msg: Image, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """Image -> 2D grey array (uint8, uint16, or float32 for 32FC1): what the DIC core takes."""
+    view, info = _raw_view(msg, max_pixels)
+    if info.bayer:
+        return _convert(view, getattr(cv2, f"COLOR_{info.bayer}2GRAY"), msg.encoding)
+    if info.channels == 1:
+        return view
+    stem = msg.encoding if msg.encoding == "8UC3" else msg.encoding.rstrip("0123456789")
+    return _convert(view, _GRAY_CODES[stem], msg.encoding)
+
+
+def _convert(view: np.ndarray, code: int, encoding: str) -> np.ndarray:
+    try:
+        return cv2.cvtColor(np.ascontiguousarray(view), code)
+    except cv2.error as err:
+        raise MessageConversionError(
+            f"OpenCV cannot convert this {encoding} image: {' '.join(str(err).split())[-200:]}"
+        ) from None
+
+
+def _default_encoding(arr: np.ndarray) -> str:
+    channels = 1 if arr.ndim == 2 else arr.shape[2]
+    defaults = {(np.dtype(np.uint8), 1): "mono8", (np.dtype(np.uint16), 1): "mono16",
+                (np.dtype(np.float32), 1): "32FC1", (np.dtype(np.uint8), 3): "bgr8",
+                (np.dtype(np.uint16), 3): "bgr16", (np.dtype(np.uint8), 4): "bgra8"}
+    key = (arr.dtype.newbyteorder("="), channels)
+    if key not in defaults:
+        raise MessageConversionError(
+            f"no image encoding for a {arr.dtype} array with {channels} channels; "
+            "pass encoding= explicitly or convert to uint8/uint16")
+    return defaults[key]
+
+
+def array_to_image(array_: np.ndarray, encoding: str | None = None, *, stamp_ns: int = 0,
+                   frame_id: str = "") -> Image:
+    """(H, W) or (H, W, C) array -> Image with a dense step (no padding), host byte order."""
+    arr = np.asarray(array_)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[:, :, 0]
+    if arr.ndim not in (2, 3) or arr.size == 0:
+        raise MessageConversionError(f"cannot make an Image from an array of shape {arr.shape}")
+    encoding = encoding or _default_encoding(arr)
+    info = encoding_info(encoding)
+    channels = 1 if arr.ndim == 2 else arr.shape[2]
+    if channels != info.channels or arr.dtype.newbyteorder("=") != info.dtype:
+        raise MessageConversionError(
+            f"encoding {encoding!r} needs {info.channels} channel(s) of {info.dtype}, "
+            f"got {channels} channel(s) of {arr.dtype}")
+    arr = np.ascontiguousarray(arr, dtype=info.dtype)  # also makes the byte order native
+    msg = Image()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.height, msg.width = int(arr.shape[0]), int(arr.shape[1])
+    msg.encoding = encoding
+    msg.is_bigendian = int(_HOST_BIG_ENDIAN and info.dtype.itemsize > 1)
+    msg.step = int(arr.shape[1] * info.channels * info.dtype.itemsize)
+    msg.data = bytes_to_uint8_array(arr)
+    return msg
+
+
+def bytes_to_uint8_array(arr: np.ndarray) -> array.array:
+    """Contiguous array -> array.array('B') in one memcpy.
+
+    The generated message setters accept an array.array('B') as is, while bytes or a list
+    are checked and converted element by element (measured: ~1 ms vs ~5 ms for 5 MB, and
+    far worse for lists).
+    """
+    out = array.array("B")
+    out.frombytes(memoryview(np.ascontiguousarray(arr)).cast("B"))
+    return out

@@ -1,0 +1,36 @@
+"""Default topic names (INTERFACE.md), in one place. Nodes use the relative names so a
+namespace remaps them; bags and tools use the absolute defaults under ``NAMESPACE``."""
+from __future__ import annotations
+
+NAMESPACE = "/stereo"
+
+# Relative names (resolved against the node namespace).
+REL_LEFT_IMAGE = "left/image_raw"
+REL_RIGHT_IMAGE = "right/image_raw"
+REL_LEFT_INFO = "left/camera_info"
+REL_RIGHT_INFO = "right/camera_info"
+REL_LEFT_TRACK = "left/dic/track"
+REL_RIGHT_TRACK = "right/dic/track"
+REL_POINTS = "dic/points"
+REL_STRAIN = "dic/strain"
+REL_STRAIN2D = "left/dic/strain2d"
+
+
+def absolute(relative: str, namespace: str = NAMESPACE) -> str:
+    """Resolve a relative topic name against a namespace ('/stereo' + 'left/image_raw')."""
+    return f"{namespace.rstrip('/')}/{relative}"
+
+
+LEFT_IMAGE = absolute(REL_LEFT_IMAGE)
+RIGHT_IMAGE = absolute(REL_RIGHT_IMAGE)
+LEFT_INFO = absolute(REL_LEFT_INFO)
+RIGHT_INFO = absolute(REL_RIGHT_INFO)
+LEFT_TRACK = absolute(REL_LEFT_TRACK)
+RIGHT_TRACK = absolute(REL_RIGHT_TRACK)
+POINTS = absolute(REL_POINTS)
+STRAIN = absolute(REL_STRAIN)
+STRAIN2D = absolute(REL_STRAIN2D)
+DIAGNOSTICS = "/diagnostics"  # absolute by ROS convention
+
+LEFT_FRAME = "left_camera_optical_frame"
+RIGHT_FRAME = "right_camera_optical_frame"

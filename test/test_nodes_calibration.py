@@ -1,0 +1,70 @@
+"""calibration_node: views from synchronised pairs, ~/calibrate, ~/save, camera_info out."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from std_srvs.srv import Trigger
+
+from stereo_dic.nodes.graph import NodeSpec
+from stereo_dic.nodes.offline import OfflineGraph
+from stereo_dic.ros.bag import read_messages
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture(scope="module")
+def calibration_bag(tmp_path_factory):
+    from stereo_dic.synthetic.scenarios import settings_with, write_scenario
+    path = tmp_path_factory.mktemp("cal") / "bag"
+    truth = write_scenario("calibration", path, settings_with(frames=10, width=480, height=384,
+                                                              samples=2), storage="sqlite3")
+    return path, truth
+
+
+def _node(tmp_path, truth, **params):
+    t = truth.extra["target"]
+    fixed = {"target": "chessboard", "rows": t["rows"], "cols": t["cols"],
+             "square": float(t["square"]), "min_views": 6, "output_dir": str(tmp_path / "cal"),
+             **params}
+    return OfflineGraph([NodeSpec("calibration", "calibration_node", fixed)])
+
+
+def test_collects_views_calibrates_saves_and_publishes_camera_info(calibration_bag, tmp_path):
+    bag, truth = calibration_bag
+    with _node(tmp_path, truth) as g:
+        out = []
+        g.bus.listeners.append(lambda topic, msg: out.append((topic, msg)))
+        node = g.node("calibration_node")
+        for topic, _, msg in read_messages(bag, ["/stereo/left/image_raw",
+                                                 "/stereo/right/image_raw"]):
+            g.deliver(topic, msg)
+        overlays = [m for t, m in out if t == "/stereo/calibration/overlay"]
+        assert len(overlays) == 10 and overlays[0].encoding == "rgb8"
+        assert len(node.calibrator.views) >= 6
+        # the services are plain methods behind std_srvs/Trigger handlers
+        refused = node._service(node.save)(Trigger.Request(), Trigger.Response())
+        assert not refused.success and "calibrate" in refused.message
+        response = node._service(node.calibrate)(Trigger.Request(), Trigger.Response())
+        assert response.success, response.message
+        infos = {t: m for t, m in out if t.endswith("camera_info")}
+        assert set(infos) == {"/stereo/left/camera_info", "/stereo/right/camera_info"}
+        right = infos["/stereo/right/camera_info"]
+        baseline = -right.p[3] / right.p[0]
+        assert baseline == pytest.approx(truth.rig.baseline, rel=1e-3)
+        assert node._service(node.save)(Trigger.Request(), Trigger.Response()).success
+        assert (tmp_path / "cal" / "left.yaml").is_file()
+        assert node._service(node.reset)(Trigger.Request(), Trigger.Response()).success
+        assert len(node.calibrator.views) == 0
+    # a restarted node publishes the saved calibration at once
+    with _node(tmp_path, truth, calibration_dir=str(tmp_path / "cal")) as g:
+        node = g.node("calibration_node")
+        assert node.infos is not None
+        np.testing.assert_allclose(node.infos[1].p, right.p, rtol=1e-9)
+
+
+def test_too_few_views_is_refused_with_a_reason(calibration_bag, tmp_path):
+    _, truth = calibration_bag
+    with _node(tmp_path, truth) as g:
+        node = g.node("calibration_node")
+        response = node._service(node.calibrate)(Trigger.Request(), Trigger.Response())
+        assert not response.success and response.message
