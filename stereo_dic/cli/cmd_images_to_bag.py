@@ -1,5 +1,8 @@
 """`stereo-dic images-to-bag --left GLOB [--right GLOB] --out BAG`: image folders -> input bag.
 
+``stereo-dic process FOLDER`` uses the same conversion for a folder of images (see
+``image_folder_cameras``).
+
 TIFF, PNG or JPEG as lab cameras save them, 8 or 16 bit, grey or colour, sorted by file name;
 frame i gets the stamp ``start + i / rate``. Both cameras must have the same number of images
 of one size. ``--calibration DIR`` adds the camera_info topics.
@@ -55,31 +58,63 @@ def _encoding(img) -> str:
     return "bgr8" if img.dtype == np.uint8 else "bgr16"
 
 
+IMAGE_SUFFIXES = (".tif", ".tiff", ".png", ".jpg", ".jpeg")
+
+
+def image_folder_cameras(folder: Path) -> dict[str, list[Path]] | None:
+    """The image files of a folder as lab cameras save them, or None if it holds none:
+    ``left/`` and ``right/`` sub-folders are a stereo sequence, images in the folder itself
+    one camera's (a 2D job). Sorted by name."""
+    def images(d: Path) -> list[Path]:
+        return sorted(f for f in d.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES)
+
+    if not folder.is_dir():
+        return None
+    if (folder / "left").is_dir() and (folder / "right").is_dir():
+        cams = {"left": images(folder / "left"), "right": images(folder / "right")}
+        return cams if cams["left"] else None
+    files = images(folder)
+    return {"left": files} if files else None
+
+
 def run(args: argparse.Namespace) -> int:
     from stereo_dic.errors import InputError
-    from stereo_dic.ros.bag import BagWriter
-    from stereo_dic.ros.image import array_to_image
 
     if not args.rate > 0:
         raise InputError("--rate must be positive")
     cams = {"left": sorted_files(args.left, "left")}
     if args.right:
         cams["right"] = sorted_files(args.right, "right")
-        if len(cams["right"]) != len(cams["left"]):
-            raise InputError(f"{len(cams['left'])} left but {len(cams['right'])} right images; "
-                             "both cameras need one image per frame")
     out = Path(args.out)
     if out.exists():
         raise InputError(f"{out} exists already; choose a new --out path")
-    ns = args.namespace.rstrip("/")
     infos = _camera_infos(args.calibration) if args.calibration else None
+    write_image_bag(cams, out, rate=args.rate, start=args.start, infos=infos,
+                    namespace=args.namespace)
+    print(f"wrote {len(cams['left'])} {'stereo pairs' if args.right else 'frames'} to {out}")
+    return 0
+
+
+def write_image_bag(cams: dict[str, list[Path]], out: Path, *, rate: float = 1.0,
+                    start: float = 1.0, infos: dict | None = None,
+                    namespace: str = "/stereo") -> None:
+    """Image files per camera -> the input bag ``out`` (written as ``out.part``, renamed at the
+    end, so an interrupted conversion never looks complete)."""
+    from stereo_dic.errors import InputError
+    from stereo_dic.ros.bag import BagWriter
+    from stereo_dic.ros.image import array_to_image
+
+    if "right" in cams and len(cams["right"]) != len(cams["left"]):
+        raise InputError(f"{len(cams['left'])} left but {len(cams['right'])} right images; "
+                         "both cameras need one image per frame")
+    ns = namespace.rstrip("/")
     shape = None
     part = out.with_name(out.name + ".part")
     if part.exists():
         raise InputError(f"{part} exists (an interrupted run?); remove it first")
     with BagWriter(part) as writer:
         for i in range(len(cams["left"])):
-            stamp = round((args.start + i / args.rate) * NS_PER_S)
+            stamp = round((start + i / rate) * NS_PER_S)
             for side, files in cams.items():
                 img = read_image(files[i])
                 if shape is None:
@@ -95,8 +130,6 @@ def run(args: argparse.Namespace) -> int:
                     info.header.stamp = msg.header.stamp
                     writer.write(f"{ns}/{side}/camera_info", info, stamp)
     part.rename(out)
-    print(f"wrote {len(cams['left'])} {'stereo pairs' if args.right else 'frames'} to {out}")
-    return 0
 
 
 def _camera_infos(directory: str) -> dict:
