@@ -5,12 +5,11 @@
 
 Without the launch package, `stereo-dic run [--processes]` starts the same graph.
 """
+from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
-
-from launch import LaunchDescription
 
 PACKAGE = "stereo_dic"
 
