@@ -32,6 +32,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--distortion-model", choices=sorted(DISTORTION_MODELS),
                         default="plumb_bob")
+    fix = parser.add_mutually_exclusive_group()
+    fix.add_argument("--fix-k3", dest="fix_k3", action="store_true", default=None,
+                     help="hold k3 (and k4-k6 of the rational model) at 0; default automatic: "
+                          "fixed when a unit k3 moves the farthest image corner < 0.1 px "
+                          "(narrow lenses)")
+    fix.add_argument("--free-k3", dest="fix_k3", action="store_false",
+                     help="always estimate k3 (and k4-k6)")
+    parser.add_argument("--fix-k2", action="store_true",
+                        help="also hold k2 at 0 (default: estimated)")
     parser.add_argument("--left-topic", default=None, help="default /stereo/left/image_raw")
     parser.add_argument("--right-topic", default=None, help="default /stereo/right/image_raw")
     parser.add_argument("--min-views", type=int, default=8,
@@ -57,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
                         args.dictionary, args.diameter)
     calibrator = Calibrator(target, distortion_model=args.distortion_model,
                             min_views=args.min_views,
-                            min_coverage_distance=args.min_coverage_distance)
+                            min_coverage_distance=args.min_coverage_distance,
+                            fix_k3=args.fix_k3, fix_k2=args.fix_k2)
     pairs = bag_io.iter_stereo_pairs(args.bag, left_topic=args.left_topic or topics.LEFT_IMAGE,
                                      right_topic=args.right_topic or topics.RIGHT_IMAGE,
                                      slop_s=args.slop)
@@ -94,6 +104,9 @@ def _print_summary(report: dict, out: str) -> None:
           f"stereo {rms['stereo']:.4f} px (OpenCV with fixed intrinsics: "
           f"{report['opencv_rms_px']['stereo_fixed_intrinsics']:.4g} px)")
     print(f"epipolar error rms {epi['rms']:.4f} px, max {epi['max']:.4f} px")
+    for side, info in report["distortion_fixed"].items():
+        held = ", ".join(info["fixed"]) or "none"
+        print(f"{side} distortion held at 0: {held} ({info['reason']})")
     print(f"baseline {report['baseline_m']:.6f} m, angle between the cameras "
           f"{report['angle_deg']:.3f} deg")
     print(f"wrote {out}/left.yaml, {out}/right.yaml, {out}/report.json")

@@ -49,6 +49,14 @@ from stereo_dic.errors import CalibrationError, InputError
 COVERAGE_RANGES = np.array([0.7, 0.7, 0.4, 0.5])
 COVERAGE_NAMES = ("x", "y", "size", "skew")
 
+# Distortion coefficients in OpenCV's order, per model.
+DISTORTION_NAMES = {"plumb_bob": ("k1", "k2", "p1", "p2", "k3"),
+                    "rational_polynomial": ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")}
+# Automatic k3 rule: hold k3 = 0 when a unit k3 (|k3| = 1, more than ordinary non-fisheye lenses
+# need) moves the farthest image corner by less than this. Its term k3 r^6 then sits far below
+# the corner noise, so a free k3 only trades off against k1, k2 and fits noise.
+K3_SHIFT_LIMIT_PX = 0.1
+
 
 @dataclass(frozen=True)
 class CalibrationSettings:
@@ -67,6 +75,11 @@ class CalibrationSettings:
     max_iterations: int = 100
     max_rms_px: float = 5.0             # a final stereo RMS above this is a failed calibration
     max_outlier_rounds: int = 20
+    # Which radial terms are held at 0 (per camera). fix_k3 None = automatic (K3_SHIFT_LIMIT_PX);
+    # in the rational model fixing k3 also fixes k4-k6 (over a field where r^6 is unobservable
+    # the denominator 1 + k4 r^2 + ... is indistinguishable from the numerator).
+    fix_k3: bool | None = None
+    fix_k2: bool = False                # manual only: k2 r^4 is observable on most sets
 
     def __post_init__(self) -> None:
         if self.distortion_model not in DISTORTION_MODELS:
@@ -355,16 +368,15 @@ def calibrate_detections(target: TargetSpec, views: list[StereoView], *,
     rejected += blurred
     _require_views(views, settings, offered, rejected)
     size_l, size_r = views[0].left.image_size, views[0].right.image_size
-    flags = cv2.CALIB_RATIONAL_MODEL if settings.distortion_model == "rational_polynomial" else 0
-
-    left = _calibrate_camera(target, [v.left for v in views], size_l, flags)
-    right = _calibrate_camera(target, [v.right for v in views], size_r, flags)
+    left = _calibrate_camera_choosing(target, [v.left for v in views], size_l, settings)
+    right = _calibrate_camera_choosing(target, [v.right for v in views], size_r, settings)
     views, voted = _agree_labelling(target, views, left.poses, right.poses)
     stereo_R, stereo_T, cv_stereo_rms = _stereo_init(target, views, left, right, size_l)
 
     # Start from whichever stereo transform fits better: OpenCV's (fixed intrinsics) or the
     # one most per-view pose pairs agree on (robust when OpenCV's diverges, e.g. rational).
-    ba = _BundleAdjustment(target, views, settings.distortion_model)
+    ba = _BundleAdjustment(target, views, settings.distortion_model,
+                           fixed=(left.fixed, right.fixed))
     candidates = [(voted[:3, :3], voted[:3, 3])]
     if stereo_R is not None:
         candidates.insert(0, (stereo_R, stereo_T))
@@ -413,7 +425,7 @@ def _adjust(ba: _BundleAdjustment, views: list[StereoView], x: np.ndarray,
         views = [v for i, v in enumerate(views) if i != worst]
         _require_views(views, settings, offered, rejected)
         x = ba.without_view(x, worst)
-        ba = _BundleAdjustment(ba.target, views, settings.distortion_model)
+        ba = _BundleAdjustment(ba.target, views, settings.distortion_model, fixed=ba.fixed)
     return ba, views, x, result
 
 
@@ -454,6 +466,65 @@ class _CameraInit:
     poses: list[tuple[np.ndarray, np.ndarray]]
     rms: float
     per_view: np.ndarray
+    fixed: tuple[str, ...] = ()         # distortion terms held at 0
+    fixed_reason: str = ""
+    r_max: float = float("nan")         # largest normalised radius of the image corners
+    k3_shift_px: float = float("nan")   # what a unit k3 moves that corner by
+
+
+_FIX_FLAGS = {"k2": cv2.CALIB_FIX_K2, "k3": cv2.CALIB_FIX_K3, "k4": cv2.CALIB_FIX_K4,
+              "k5": cv2.CALIB_FIX_K5, "k6": cv2.CALIB_FIX_K6}
+
+
+def radial_reach(K: np.ndarray, size) -> tuple[float, float]:
+    """(r_max, k3 shift): the largest normalised radius |x_n| of the image's corners, and how
+    far (px) a unit k3 moves that corner: |x_n| r_max^6 in pixels, i.e. its distance from the
+    principal point times r_max^6."""
+    w, h = size
+    corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]])
+    f = np.array([K[0, 0], K[1, 1]])
+    xn = (corners - K[:2, 2]) / f
+    k = int(np.argmax(np.hypot(xn[:, 0], xn[:, 1])))
+    r_max = float(np.hypot(*xn[k]))
+    return r_max, float(np.hypot(*(f * xn[k])) * r_max ** 6)
+
+
+def _fixed_terms(settings: CalibrationSettings, fix_k3: bool) -> tuple[str, ...]:
+    fixed = ["k2"] if settings.fix_k2 else []
+    if fix_k3:
+        fixed += ["k3"] + (["k4", "k5", "k6"]
+                           if settings.distortion_model == "rational_polynomial" else [])
+    return tuple(fixed)
+
+
+def _flags_for(settings: CalibrationSettings, fixed: tuple[str, ...]) -> int:
+    flags = cv2.CALIB_RATIONAL_MODEL if settings.distortion_model == "rational_polynomial" else 0
+    for name in fixed:
+        flags |= _FIX_FLAGS[name]
+    return flags
+
+
+def _calibrate_camera_choosing(target: TargetSpec, dets: list[Detection], size,
+                               settings: CalibrationSettings) -> _CameraInit:
+    """Calibrate one camera, holding the distortion terms the settings (or the automatic k3
+    rule, judged on a first calibration with k3 held: its focal length is the better
+    conditioned one) say are fixed."""
+    if settings.fix_k3 is None:
+        probe = _calibrate_camera(target, dets, size,
+                                  _flags_for(settings, _fixed_terms(settings, True)))
+        r_max, shift = radial_reach(probe.K, size)
+        fix_k3 = shift < K3_SHIFT_LIMIT_PX
+        reason = (f"automatic: a unit k3 moves the farthest image corner (r_max {r_max:.3f}) "
+                  f"by {shift:.3g} px, {'<' if fix_k3 else '>='} {K3_SHIFT_LIMIT_PX} px")
+    else:
+        probe, fix_k3 = None, settings.fix_k3
+        reason = f"set: fix_k3={fix_k3}"
+    fixed = _fixed_terms(settings, fix_k3)
+    cam = probe if probe is not None and fix_k3 else _calibrate_camera(
+        target, dets, size, _flags_for(settings, fixed))
+    cam.fixed, cam.fixed_reason = fixed, reason
+    cam.r_max, cam.k3_shift_px = radial_reach(cam.K, size)
+    return cam
 
 
 def _calibrate_camera(target: TargetSpec, dets: list[Detection], size, flags) -> _CameraInit:
@@ -559,11 +630,19 @@ class _BundleAdjustment:
     (rvec, tvec) target pose in the left camera per view. Residuals per view: left points
     (x, y interleaved), then right points."""
 
-    def __init__(self, target: TargetSpec, views: list[StereoView], model: str) -> None:
+    def __init__(self, target: TargetSpec, views: list[StereoView], model: str, *,
+                 fixed: tuple[tuple[str, ...], tuple[str, ...]] = ((), ())) -> None:
         self.target = target
         self.nd = DISTORTION_MODELS[model]
-        self.ni = 4 + self.nd
-        self.n_shared = 2 * self.ni + 6
+        self.names = ("fx", "fy", "cx", "cy") + DISTORTION_NAMES[model]
+        # Fixed distortion terms are not parameters at all (held at 0): each camera's block
+        # holds only its free intrinsics, so the normal matrix stays regular.
+        self.fixed = (tuple(fixed[0]), tuple(fixed[1]))
+        self.free = [np.array([n not in f for n in self.names]) for f in self.fixed]
+        sizes = [int(m.sum()) for m in self.free]
+        self.intr = [slice(0, sizes[0]), slice(sizes[0], sizes[0] + sizes[1])]
+        self.stereo = sizes[0] + sizes[1]   # index of the stereo rvec, then tvec
+        self.n_shared = self.stereo + 6
         obj = target.object_points()
         self.obj_l = [obj[v.left.ids] for v in views]
         self.obj_r = [obj[v.right.ids] for v in views]
@@ -580,22 +659,27 @@ class _BundleAdjustment:
 
     # -- packing
     def pack(self, Kl, dl, Kr, dr, R, T, poses) -> np.ndarray:
-        parts = [self._intr(Kl, dl), self._intr(Kr, dr), rotation_vector(R), np.ravel(T)]
+        parts = [self._intr(Kl, dl, 0), self._intr(Kr, dr, 1), rotation_vector(R), np.ravel(T)]
         parts += [np.concatenate([np.ravel(r), np.ravel(t)]) for r, t in poses]
         return np.concatenate(parts).astype(np.float64)
 
-    def _intr(self, K, d) -> np.ndarray:
+    def _intr(self, K, d, camera: int) -> np.ndarray:
         d = np.zeros(self.nd) if d is None else np.resize(np.ravel(d)[: self.nd], self.nd)
-        return np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], d])
+        return np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], d])[self.free[camera]]
+
+    def full_intrinsics(self, x: np.ndarray, camera: int) -> np.ndarray:
+        """(fx, fy, cx, cy, dist...) of a camera, fixed terms as 0."""
+        p = np.zeros(4 + self.nd)
+        p[self.free[camera]] = x[self.intr[camera]]
+        return p
 
     def unpack(self, x):
-        ni = self.ni
         cams = []
         for c in range(2):
-            p = x[c * ni:(c + 1) * ni]
+            p = self.full_intrinsics(x, c)
             K = np.array([[p[0], 0, p[2]], [0, p[1], p[3]], [0, 0, 1.0]])
             cams.append((K, p[4:].copy()))
-        rs, ts = x[2 * ni: 2 * ni + 3], x[2 * ni + 3: 2 * ni + 6]
+        rs, ts = x[self.stereo: self.stereo + 3], x[self.stereo + 3: self.stereo + 6]
         poses = x[self.n_shared:].reshape(-1, 6)
         return cams, rs, ts, poses
 
@@ -648,7 +732,8 @@ class _BundleAdjustment:
         return np.concatenate(parts)
 
     def jacobian(self, x: np.ndarray) -> BlockJacobian:
-        ni = self.ni
+        st = self.stereo
+        free_l, free_r = self.free
         shared = np.zeros((self.m, self.n_shared))
         blocks = []
         for v, (il, _, jl, jr, d) in enumerate(self._project(x, True)):
@@ -658,15 +743,15 @@ class _BundleAdjustment:
             block = np.zeros((rows.stop - rows.start, 6))
             # left image: pose directly, left intrinsics
             block[:nl, :3], block[:nl, 3:] = jl[:, :3], jl[:, 3:6]
-            shared[rows.start: rows.start + nl, :ni] = jl[:, 6: 10 + self.nd]
+            shared[rows.start: rows.start + nl, self.intr[0]] = jl[:, 6: 10 + self.nd][:, free_l]
             # right image: pose composed with the stereo transform (chain rule via composeRT)
             Jr_r, Jr_t = jr[:, :3], jr[:, 3:6]
             block[nl:, :3] = Jr_r @ dr3dr1
             block[nl:, 3:] = Jr_t @ dt3dt1
             right_rows = slice(rows.start + nl, rows.stop)
-            shared[right_rows, ni: 2 * ni] = jr[:, 6: 10 + self.nd]
-            shared[right_rows, 2 * ni: 2 * ni + 3] = Jr_r @ dr3dr2 + Jr_t @ dt3dr2
-            shared[right_rows, 2 * ni + 3:] = Jr_t
+            shared[right_rows, self.intr[1]] = jr[:, 6: 10 + self.nd][:, free_r]
+            shared[right_rows, st: st + 3] = Jr_r @ dr3dr2 + Jr_t @ dt3dr2
+            shared[right_rows, st + 3:] = Jr_t
             blocks.append(block)
         return BlockJacobian(shared, blocks, self.rows)
 
@@ -741,18 +826,22 @@ def _uncertainty(ba: _BundleAdjustment, x: np.ndarray) -> dict:
     sigma2 = float(r @ r) / dof
     cov = shared_covariance(ba.jacobian(x)) * sigma2
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
-    ni = ba.ni
     out = {"residual_sigma_px": float(np.sqrt(sigma2))}
     for c, name in enumerate(("left", "right")):
+        # full layout: a fixed term has no variance (it is held), reported as 0
+        full = np.zeros(len(ba.names))
+        full[ba.free[c]] = std[ba.intr[c]]
         for k, p in enumerate(("fx", "fy", "cx", "cy")):
-            out[f"{name}_{p}_px"] = float(std[c * ni + k])
-    ts = x[2 * ni + 3: 2 * ni + 6]
+            out[f"{name}_{p}_px"] = float(full[k])
+        out[f"{name}_dist"] = {n: float(v) for n, v in zip(ba.names[4:], full[4:], strict=True)}
+    st = ba.stereo
+    ts = x[st + 3: st + 6]
     u = ts / np.linalg.norm(ts)
-    cov_t = cov[2 * ni + 3: 2 * ni + 6, 2 * ni + 3: 2 * ni + 6]
+    cov_t = cov[st + 3: st + 6, st + 3: st + 6]
     out["baseline_m"] = float(np.sqrt(max(u @ cov_t @ u, 0.0)))
-    rs = x[2 * ni: 2 * ni + 3]
+    rs = x[st: st + 3]
     w = rs / max(np.linalg.norm(rs), 1e-12)
-    cov_r = cov[2 * ni: 2 * ni + 3, 2 * ni: 2 * ni + 3]
+    cov_r = cov[st: st + 3, st: st + 3]
     out["angle_deg"] = float(np.degrees(np.sqrt(max(w @ cov_r @ w, 0.0))))
     # expected size of the whole stereo rotation error (all three axes)
     out["rotation_deg"] = float(np.degrees(np.sqrt(max(np.trace(cov_r), 0.0))))
@@ -783,6 +872,9 @@ def _report(target, settings, views, rejected, rig, ba, x, result: LMResult | No
     return {
         "target": dataclasses.asdict(target),
         "distortion_model": settings.distortion_model,
+        "distortion_fixed": {name: {"fixed": list(cam.fixed), "reason": cam.fixed_reason,
+                                    "r_max": cam.r_max, "k3_shift_px": cam.k3_shift_px}
+                             for name, cam in (("left", left), ("right", right))},
         "image_size": {"left": list(views[0].left.image_size),
                        "right": list(views[0].right.image_size)},
         "rms_px": {"left": stats["left"], "right": stats["right"], "stereo": stats["stereo"]},

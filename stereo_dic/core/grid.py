@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 from stereo_dic.errors import InputError
 
@@ -133,21 +134,117 @@ def grid_neighbours(grid_shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray
 
 
 def nearest_neighbours(points: np.ndarray, k: int = 6) -> tuple[np.ndarray, np.ndarray]:
-    """k-nearest-neighbour adjacency of scattered points as CSR (NaN points have none)."""
+    """k-nearest-neighbour adjacency of scattered points as CSR (indptr (N+1,), indices).
+
+    Exact: each finite point gets the ``min(k, n_finite - 1)`` other finite points with the
+    smallest squared distance ``dx*dx + dy*dy`` (float64), ties broken by the smaller index,
+    listed in that (distance, index) order. Non-finite points have no neighbours and are
+    nobody's neighbour; a single point has none. Duplicates are neighbours at distance 0.
+    Average O(N) for points of roughly uniform density (bucket grid); one dense cluster in a
+    wide bounding box costs up to (cluster size)^2 distance evaluations.
+    """
+    if int(k) != k or k < 1:
+        raise InputError(f"k must be a positive integer, got {k}")
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     n = pts.shape[0]
-    k = max(1, min(k, n - 1))
-    finite = np.all(np.isfinite(pts), axis=1)
-    p = np.where(finite[:, None], pts, 1e12)
-    nb = np.full((n, k), -1, dtype=np.int64)
-    chunk = max(1, 4_000_000 // max(n, 1))
-    for s in range(0, n, chunk):
-        d = ((p[s:s + chunk, None, :] - p[None, :, :]) ** 2).sum(-1)
-        d[np.arange(d.shape[0]), np.arange(s, s + d.shape[0])] = np.inf
-        part = np.argpartition(d, k - 1, axis=1)[:, :k] if n > k else np.argsort(d, 1)[:, :k]
-        nb[s:s + chunk] = part
-    nb[~finite] = -1
+    finite_idx = np.flatnonzero(np.all(np.isfinite(pts), axis=1))
+    m = finite_idx.size
+    kk = min(int(k), m - 1)
+    nb = np.full((n, max(kk, 0)), -1, dtype=np.int64)
+    if kk >= 1:
+        nb[finite_idx] = _bucket_knn(pts[finite_idx], kk, finite_idx)
     return _dense_to_csr(nb)
+
+
+POINTS_PER_CELL = 2.0  # bucket occupancy: the 3x3 block around a point holds ~18 candidates
+
+
+def _bucket_knn(p: np.ndarray, k: int, labels: np.ndarray) -> np.ndarray:
+    """(m, k) labels of the k nearest of the finite points ``p`` (m, 2), m > k, by
+    (distance, label); labels increase with the row so the index tie-break is preserved."""
+    m = p.shape[0]
+    lo = p.min(axis=0)
+    extent = p.max(axis=0) - lo
+    area = float(extent[0] * extent[1])
+    if area > 0:
+        cell = np.sqrt(POINTS_PER_CELL * area / m)
+    else:  # collinear or all identical: buckets along the line (or one bucket)
+        cell = POINTS_PER_CELL * float(extent.max()) / m or 1.0
+    shape = np.minimum(extent // cell, m).astype(np.int64) + 1  # (nx, ny), capped for safety
+    cxy = np.minimum(((p - lo) // cell).astype(np.int64), shape - 1)
+    cell_id = cxy[:, 1] * shape[0] + cxy[:, 0]
+    order = np.argsort(cell_id, kind="stable")  # ascending labels inside each bucket
+    starts = np.searchsorted(cell_id[order], np.arange(shape[0] * shape[1] + 1))
+    # Rounding slack for the ring bound: far below any real spacing, so only costs rings.
+    slack = 1e-9 * (float(np.abs(p).max()) + float(extent.max()) + cell)
+    return _knn_kernel(p, cxy, order, starts, int(shape[0]), int(shape[1]), float(lo[0]),
+                       float(lo[1]), float(cell), slack, int(k), labels.astype(np.int64))
+
+
+# Hand-written (no scipy KD-tree at runtime; OpenCV's FLANN is approximate and breaks ties
+# arbitrarily): rings of buckets around each point until k candidates are known and the
+# nearest unvisited bucket is farther than the k-th candidate.
+@njit(cache=True)
+def _knn_kernel(p, cxy, order, starts, nx, ny, x0, y0, cell, slack, k, labels):  # noqa: PLR0913
+    m = p.shape[0]
+    out = np.empty((m, k), dtype=np.int64)
+    best_d = np.empty(k)
+    best_j = np.empty(k, dtype=np.int64)
+    max_ring = max(nx, ny)
+    for i in range(m):
+        qx, qy = p[i, 0], p[i, 1]
+        cx, cy = cxy[i, 0], cxy[i, 1]
+        count = 0
+        for r in range(max_ring + 1):
+            for by in range(cy - r, cy + r + 1):
+                if by < 0 or by >= ny:
+                    continue
+                edge_row = by == cy - r or by == cy + r
+                step = 1 if edge_row else 2 * r
+                for bx in range(cx - r, cx + r + 1, step):
+                    if bx < 0 or bx >= nx:
+                        continue
+                    b = by * nx + bx
+                    for t in range(starts[b], starts[b + 1]):
+                        j = order[t]
+                        if j == i:
+                            continue
+                        dx = p[j, 0] - qx
+                        dy = p[j, 1] - qy
+                        d = dx * dx + dy * dy
+                        if count == k and (d > best_d[k - 1]
+                                           or (d == best_d[k - 1] and j > best_j[k - 1])):
+                            continue
+                        pos = count if count < k else k - 1
+                        while pos > 0 and (best_d[pos - 1] > d
+                                           or (best_d[pos - 1] == d and best_j[pos - 1] > j)):
+                            best_d[pos] = best_d[pos - 1]
+                            best_j[pos] = best_j[pos - 1]
+                            pos -= 1
+                        best_d[pos] = d
+                        best_j[pos] = j
+                        if count < k:
+                            count += 1
+            if count == k:
+                # Distance from the query to the nearest bucket outside rings 0..r (sides
+                # against the grid's border have none beyond).
+                bound = np.inf
+                if cx - r > 0:
+                    bound = min(bound, qx - (x0 + (cx - r) * cell))
+                if cx + r < nx - 1:
+                    bound = min(bound, x0 + (cx + r + 1) * cell - qx)
+                if cy - r > 0:
+                    bound = min(bound, qy - (y0 + (cy - r) * cell))
+                if cy + r < ny - 1:
+                    bound = min(bound, y0 + (cy + r + 1) * cell - qy)
+                bound -= slack
+                if bound > 0 and bound * bound > best_d[k - 1]:
+                    break
+                if bound == np.inf:
+                    break
+        for t in range(k):
+            out[i, t] = labels[best_j[t]]
+    return out
 
 
 def _dense_to_csr(nb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -236,11 +236,24 @@ def shared_covariance(J: Jacobian) -> np.ndarray:
     Multiply by the residual variance to get the parameters' covariance. For a BlockJacobian
     this is the inverse of the Schur complement, i.e. the blocks are marginalised out.
     """
+    # Columns are scaled to unit norm first (J D), then (J^T J)^-1 = D ((J D)^T (J D))^-1 D:
+    # the same inverse, but pinv no longer truncates a weakly observed parameter (e.g. k3 of a
+    # narrow lens, whose column is ~1e-6 of a pose column) to a false zero variance.
     if isinstance(J, BlockJacobian):
-        normal = _BlockNormal(J, np.zeros(J.shape[0]))
+        d = _unit_scales(J.shared)
+        scaled = BlockJacobian(J.shared * d, [b * _unit_scales(b) for b in J.blocks],
+                               J.row_slices)
+        normal = _BlockNormal(scaled, np.zeros(J.shape[0]))
         S = normal.U.copy()
         for W, V in zip(normal.W, normal.V, strict=True):
             S -= W @ np.linalg.pinv(V) @ W.T
-        return np.linalg.pinv(S)
+        return np.linalg.pinv(S) * np.outer(d, d)
     J = np.asarray(J, dtype=np.float64)
-    return np.linalg.pinv(J.T @ J)
+    d = _unit_scales(J)
+    Js = J * d
+    return np.linalg.pinv(Js.T @ Js) * np.outer(d, d)
+
+
+def _unit_scales(A: np.ndarray) -> np.ndarray:
+    norms = np.linalg.norm(A, axis=0)
+    return np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 1.0)
