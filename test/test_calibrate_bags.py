@@ -53,6 +53,11 @@ def calibration_errors(bag: Path, out: Path) -> dict:
         "sigma": report["uncertainty_1sigma"],
         "views_used": len(report["views_used"]),
         "views_rejected": report["views_rejected"],
+        "fixed": {side: info["fixed"] for side, info in report["distortion_fixed"].items()},
+        "k3_shift_px": {side: info["k3_shift_px"]
+                        for side, info in report["distortion_fixed"].items()},
+        "dist": {"left": rig.left.dist, "right": rig.right.dist},
+        "truth_dist": {"left": truth.left.dist, "right": truth.right.dist},
     }
 
 
@@ -76,6 +81,40 @@ def test_chessboard_bag_meets_the_targets(tmp_path: Path) -> None:
     err = make_and_calibrate(tmp_path, "chessboard", 24, distance=WIDE)
     assert_meets_issue_targets(err)
     assert err["views_used"] == 24 and not err["views_rejected"]
+    # 36 deg field: a unit k3 moves the image corner ~2 px, so k3 is estimated
+    assert err["fixed"] == {"left": [], "right": []}, err["k3_shift_px"]
+    assert min(err["k3_shift_px"].values()) > 1.0
+
+
+DEMO_BAG = Path(__file__).resolve().parents[1] / "bags" / "calibration"
+
+
+@pytest.mark.skipif(not (DEMO_BAG / "truth.json").is_file(), reason="bags/calibration missing")
+def test_demo_bag_holds_the_unobservable_k3(tmp_path: Path) -> None:
+    """The bundled narrow-lens bag (14.6 deg field): the automatic rule holds k3 = 0 and the
+    recovered radial terms come close to the truth, where a free k3 spends itself on noise
+    (k3 = -27.6 +- 50, k2 = 0.79 against 0.12); nothing else gets worse."""
+    runs = {}
+    for name, extra in (("auto", []), ("free", ["--free-k3"])):
+        out = tmp_path / name
+        assert main(["calibrate", *calibrate_argv(DEMO_BAG, out), *extra]) == 0
+        runs[name] = calibration_errors(DEMO_BAG, out)
+    auto, free = runs["auto"], runs["free"]
+    assert auto["fixed"] == {"left": ["k3"], "right": ["k3"]}
+    assert max(auto["k3_shift_px"].values()) < 0.02
+    assert free["fixed"] == {"left": [], "right": []}
+    for side in ("left", "right"):
+        d, t = auto["dist"][side], auto["truth_dist"][side]
+        sigma = auto["sigma"][f"{side}_dist"]
+        assert d[4] == 0.0 and sigma["k3"] == 0.0
+        assert abs(d[0] / t[0] - 1) < 0.10, (side, d)
+        assert abs(d[1] - t[1]) < 3 * sigma["k2"] and abs(d[1]) < 0.4, (side, d, sigma)
+        # free, the same term is visibly unobservable: 1 sigma of k3 in the tens
+        assert free["sigma"][f"{side}_dist"]["k3"] > 10
+    assert auto["fx_pct"] < 0.1 and auto["fy_pct"] < 0.1 and auto["baseline_pct"] < 0.1
+    for key in ("fx_pct", "fy_pct", "c_px", "baseline_pct", "rotation_deg"):
+        assert auto[key] <= free[key], (key, auto[key], free[key])
+    assert auto["stereo_rms_px"] < 1.001 * free["stereo_rms_px"] < 0.05
 
 
 @pytest.mark.slow

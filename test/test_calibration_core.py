@@ -245,3 +245,47 @@ def test_collinear_partial_detection_is_not_kept() -> None:
     line = Detection(v.left.corners[row], row, SIZE, 0.8)
     res = Calibrator(CHESS).add_detections(line, v.right)
     assert not res.accepted and "one line" in res.reason
+
+
+def test_automatic_k3_rule_leaves_k3_free_on_a_wide_field(chess_result) -> None:
+    # f 2400 px over 1280 x 1024: r_max = 0.34, a unit k3 moves the corner ~1.3 px > 0.1 px
+    truth, _, cal = chess_result
+    for side in ("left", "right"):
+        info = cal.report["distortion_fixed"][side]
+        assert info["fixed"] == [] and info["reason"].startswith("automatic")
+        assert 0.33 < info["r_max"] < 0.35 and info["k3_shift_px"] > 1.0
+        sigma = cal.report["uncertainty_1sigma"][f"{side}_dist"]
+        assert set(sigma) == {"k1", "k2", "p1", "p2", "k3"} and 0 < sigma["k3"] < 1
+    # truth k3 -0.05 / 0.02 is recovered within 4 reported sigma
+    for cam, ref, side in ((cal.rig.left, truth.left, "left"), (cal.rig.right, truth.right,
+                                                                 "right")):
+        k3_sigma = cal.report["uncertainty_1sigma"][f"{side}_dist"]["k3"]
+        assert abs(cam.dist[4] - ref.dist[4]) < 4 * k3_sigma
+
+
+def test_radial_reach_of_the_demo_lens() -> None:
+    from stereo_dic.core.calibration import radial_reach
+
+    K = np.array([[2460.0, 0, 319.5], [0, 2460.0, 255.5], [0, 0, 1]])
+    r_max, shift = radial_reach(K, (640, 512))
+    corner = np.hypot(320.0, 256.0)  # pixel centres at 0..639: the image edge is 0.5 px out
+    assert r_max == pytest.approx(corner / 2460.0, rel=1e-9)
+    assert shift == pytest.approx(corner * r_max ** 6, rel=1e-9)
+    assert 0.008 < shift < 0.01   # the demo rig: k3 unobservable
+
+
+def test_fixed_terms_are_held_at_zero_in_both_solvers() -> None:
+    truth = truth_rig("rational_polynomial")
+    views = synthetic_views(CHESS, truth, 25, seed=5)
+    settings = CalibrationSettings(distortion_model="rational_polynomial", fix_k3=True,
+                                   fix_k2=True)
+    cal = calibrate_detections(CHESS, views, settings=settings)
+    for cam, side in ((cal.rig.left, "left"), (cal.rig.right, "right")):
+        np.testing.assert_array_equal(cam.dist[[1, 4, 5, 6, 7]], 0.0)
+        assert cam.dist[0] != 0 and cam.dist[2] != 0
+        info = cal.report["distortion_fixed"][side]
+        assert info["fixed"] == ["k2", "k3", "k4", "k5", "k6"]
+        assert info["reason"] == "set: fix_k3=True"
+        sigma = cal.report["uncertainty_1sigma"][f"{side}_dist"]
+        assert [sigma[k] for k in ("k2", "k3", "k4", "k5", "k6")] == [0.0] * 5
+        assert sigma["k1"] > 0

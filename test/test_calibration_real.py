@@ -48,6 +48,10 @@ def test_bundle_adjustment_beats_plain_opencv(real_calibration) -> None:
     # plain OpenCV (calibrateCamera + stereoCalibrate with fixed intrinsics): ~0.6 px
     assert rep["opencv_rms_px"]["stereo_fixed_intrinsics"] > 0.4
     assert rep["rms_px"]["stereo"] < 0.12
+    assert rep["rms_px"]["stereo"] < 0.095  # 0.093 px measured
+    # a ~45 deg field (r_max 0.37): a unit k3 moves the corner ~1 px, so k3 stays free
+    assert all(d["fixed"] == [] and d["k3_shift_px"] > 0.5
+               for d in rep["distortion_fixed"].values())
     assert rep["rms_px"]["left"] < 0.12 and rep["rms_px"]["right"] < 0.12
     assert rep["epipolar_error_px"]["rms"] < 0.1
     assert rep["epipolar_error_px"]["points"] == 20 * 77

@@ -125,3 +125,17 @@ def test_bad_start_and_settings_raise() -> None:
         levenberg_marquardt(lambda x: np.array([np.nan]), [0.0])
     with pytest.raises(InputError):
         LMSettings(lambda_factor=1.0)
+
+
+def test_covariance_of_a_weakly_observed_parameter_is_not_truncated() -> None:
+    # columns 1e6 and 1e-4 apart (a pose column next to a narrow lens' k3): the normal matrix
+    # spans 1e20, beyond pinv's cut-off unless the columns are scaled first
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(40, 3))
+    scales = np.array([1e6, 1.0, 1e-4])
+    exact = np.linalg.inv(A.T @ A) / np.outer(scales, scales)
+    np.testing.assert_allclose(shared_covariance(A * scales), exact, rtol=1e-8)
+    blocks = [rng.normal(size=(20, 2)) for _ in range(2)]
+    J = BlockJacobian(A * scales, blocks, [slice(0, 20), slice(20, 40)])
+    dense = np.linalg.inv(J.to_dense().T @ J.to_dense())
+    assert shared_covariance(J)[2, 2] == pytest.approx(dense[2, 2], rel=1e-6)

@@ -304,8 +304,8 @@ def lattice_of(points: np.ndarray, *, max_fill: float = 4.0):
     Returns (index (N,) into the row-major grid, grid points (R * C, 2), (R, C)), or None for
     scattered points, duplicates, NaN, or a grid more than ``max_fill`` times larger than N.
     The points of interest are usually the ``inside`` part of a ``make_grid`` grid; handing
-    the tracker the whole grid with ``grid_shape`` gives it grid adjacency instead of its
-    brute-force nearest-neighbour search (O(N^2): 3 of the 4 s of a 7,575-point match).
+    the tracker the whole grid with ``grid_shape`` gives it exact grid adjacency (4- and
+    8-neighbours of the lattice) instead of a nearest-neighbour search over scattered points.
     """
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     if len(pts) < 4 or not np.isfinite(pts).all():
