@@ -247,6 +247,10 @@
     distortion_model: plumb_bob
     # views needed before ~/calibrate [read-only: a change needs a new reference, set it at start]
     min_views: 8
+    # radial term k3: auto = held at 0 where the lens cannot observe it (narrow field), free, or held (one of: auto, free, held) [read-only: a change needs a new reference, set it at start]
+    k3: auto
+    # try the slower target detector fallbacks on every pair (false saves CPU on live streams) [read-only: a change needs a new reference, set it at start]
+    thorough_detection: true
     # saved calibration to publish at start [read-only: a change needs a new reference, set it at start]
     calibration_dir: ''
     # where ~/save writes left.yaml, right.yaml and report.json

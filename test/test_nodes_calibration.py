@@ -68,3 +68,15 @@ def test_too_few_views_is_refused_with_a_reason(calibration_bag, tmp_path):
         node = g.node("calibration_node")
         response = node._service(node.calibrate)(Trigger.Request(), Trigger.Response())
         assert not response.success and response.message
+
+
+@pytest.mark.parametrize(("k3", "fix_k3"), [("auto", None), ("held", True), ("free", False)])
+def test_the_k3_and_detection_parameters_reach_the_calibrator(tmp_path, k3, fix_k3):
+    fixed = {"rows": 6, "cols": 8, "square": 0.01, "k3": k3, "thorough_detection": False,
+             "output_dir": str(tmp_path / "cal")}
+    g = OfflineGraph([NodeSpec("calibration", "calibration_node", fixed)])
+    try:
+        settings = g.node("calibration_node").calibrator.settings
+        assert settings.fix_k3 is fix_k3 and settings.thorough_detection is False
+    finally:
+        g.close()

@@ -26,6 +26,7 @@ from stereo_dic.ros.image import array_to_image, image_to_gray, stamp_to_ns
 from stereo_dic.ros.sync import StereoSynchronizer
 
 TARGET_KINDS = ("chessboard", "charuco", "circles", "acircles")
+K3_CHOICES = {"auto": None, "free": False, "held": True}  # -> CalibrationSettings.fix_k3
 
 
 def parameter_specs() -> list[ParamSpec]:
@@ -44,6 +45,11 @@ def parameter_specs() -> list[ParamSpec]:
                   choices=("plumb_bob", "rational_polynomial"), read_only=True),
         ParamSpec("min_views", d.min_views, "views needed before ~/calibrate", 3, 1000,
                   read_only=True),
+        ParamSpec("k3", "auto", "radial term k3: auto = held at 0 where the lens cannot observe "
+                  "it (narrow field), free, or held", choices=tuple(K3_CHOICES),
+                  read_only=True),
+        ParamSpec("thorough_detection", d.thorough_detection, "try the slower target detector "
+                  "fallbacks on every pair (false saves CPU on live streams)", read_only=True),
         ParamSpec("calibration_dir", "", "saved calibration to publish at start", read_only=True),
         ParamSpec("output_dir", "calibration", "where ~/save writes left.yaml, right.yaml and "
                   "report.json"),
@@ -62,7 +68,8 @@ class CalibrationNode(DicNode):
         target = TargetSpec(p["target"], p["rows"], p["cols"], p["square"],
                             p["marker"] or None, p["dictionary"])
         self.calibrator = Calibrator(target, distortion_model=p["distortion_model"],
-                                     min_views=p["min_views"])
+                                     min_views=p["min_views"], fix_k3=K3_CHOICES[p["k3"]],
+                                     thorough_detection=p["thorough_detection"])
         self.calibration = None
         self.infos: tuple[CameraInfo, CameraInfo] | None = None
         self._pairs_seen = 0
