@@ -51,13 +51,6 @@ def read_image(path: Path):
     return img
 
 
-def _encoding(img) -> str:
-    import numpy as np
-    if img.ndim == 2:
-        return "mono8" if img.dtype == np.uint8 else "mono16"
-    return "bgr8" if img.dtype == np.uint8 else "bgr16"
-
-
 IMAGE_SUFFIXES = (".tif", ".tiff", ".png", ".jpg", ".jpeg")
 
 
@@ -122,8 +115,8 @@ def write_image_bag(cams: dict[str, list[Path]], out: Path, *, rate: float = 1.0
                 elif img.shape != shape:
                     raise InputError(f"{files[i]} is {img.shape}, the first image {shape}; "
                                      "every image must have the same size")
-                msg = array_to_image(img, _encoding(img), stamp_ns=stamp,
-                                     frame_id=f"{side}_camera_optical_frame")
+                # encoding from the array: mono8/mono16, colour as read_image gives it bgr8/bgr16
+                msg = array_to_image(img, stamp_ns=stamp, frame_id=f"{side}_camera_optical_frame")
                 writer.write(f"{ns}/{side}/image_raw", msg, stamp)
                 if infos is not None:
                     info = infos[side]

@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +31,13 @@ import cv2
 import numpy as np
 
 from stereo_dic.core import calibration_io
-from stereo_dic.core.camera import DISTORTION_MODELS, CameraModel, StereoRig, rotation_vector
+from stereo_dic.core.camera import (
+    DISTORTION_MODELS,
+    CameraModel,
+    StereoRig,
+    rodrigues,
+    rotation_vector,
+)
 from stereo_dic.core.levenberg_marquardt import (
     BlockJacobian,
     LMResult,
@@ -43,6 +47,7 @@ from stereo_dic.core.levenberg_marquardt import (
 )
 from stereo_dic.core.planar import planar_parameters
 from stereo_dic.core.targets import Detection, TargetDetector, TargetSpec
+from stereo_dic.core.triangulation import epipolar_distance
 from stereo_dic.errors import CalibrationError, InputError
 
 # Spread of each coverage parameter (x, y, size, skew) that counts as complete (ROS's ranges).
@@ -167,7 +172,7 @@ class StereoCalibration:
         calibration_io.save_calibration_dir(out, self.rig)
         return {"left": out / calibration_io.LEFT_YAML,
                 "right": out / calibration_io.RIGHT_YAML,
-                "report": _write_text_atomic(out / "report.json", report_text)}
+                "report": calibration_io.write_text_atomic(out / "report.json", report_text)}
 
 
 def _json_safe(value):
@@ -187,22 +192,9 @@ def _json_text(data: dict) -> str:
     return json.dumps(_json_safe(data), indent=2) + "\n"
 
 
-def _write_text_atomic(path: Path, text: str) -> Path:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; a report is for everyone to read
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def write_json_atomic(path: str | Path, data: dict) -> Path:
     """Write JSON through a temporary file in the same folder and an atomic rename."""
-    return _write_text_atomic(Path(path), _json_text(data))
+    return calibration_io.write_text_atomic(path, _json_text(data))
 
 
 # ---------------------------------------------------------------------------------- coverage
@@ -213,7 +205,7 @@ def coverage_params(target: TargetSpec, det: Detection) -> np.ndarray:
     The outline comes from the homography of the detected points, so a partial ChArUco board
     counts with its full extent.
     """
-    obj = target.object_points()[det.ids][:, :2]
+    obj = det.object_points(target)[:, :2]
     H, _ = cv2.findHomography(obj, det.corners, 0)
     if H is None:
         return np.array([0.5, 0.5, 0.0, 0.0])
@@ -269,7 +261,6 @@ class Calibrator:
         self._params: list[tuple[np.ndarray, np.ndarray]] = []
         self._offered = 0
         self._rejected: list[dict] = []
-        self._sizes: tuple[tuple[int, int], tuple[int, int]] | None = None
 
     @property
     def views(self) -> list[StereoView]:
@@ -303,7 +294,6 @@ class Calibrator:
         if accepted:
             self._views.append(StereoView(label, left, right))
             self._params.append((pl, pr))
-            self._sizes = self._sizes or (left.image_size, right.image_size)
             reason = f"kept as view {len(self._views)}"
         else:
             self._rejected.append({"view": label, "reason": reason})
@@ -317,9 +307,11 @@ class Calibrator:
         for det, side in ((dl, "left"), (dr, "right")):
             if not _spans_plane(self.target, det):
                 return f"target points in the {side} image lie (nearly) on one line"
-        if self._sizes is not None and self._sizes != (dl.image_size, dr.image_size):
-            return (f"image sizes {dl.image_size}/{dr.image_size} differ from the first "
-                    f"view's {self._sizes[0]}/{self._sizes[1]}")
+        if self._views:
+            sizes = (self._views[0].left.image_size, self._views[0].right.image_size)
+            if sizes != (dl.image_size, dr.image_size):
+                return (f"image sizes {dl.image_size}/{dr.image_size} differ from the first "
+                        f"view's {sizes[0]}/{sizes[1]}")
         if self._params and self.settings.min_coverage_distance > 0:
             dist = [max(np.abs(pl - ql).sum(), np.abs(pr - qr).sum()) for ql, qr in self._params]
             k = int(np.argmin(dist))
@@ -338,7 +330,7 @@ class Calibrator:
 
 def _spans_plane(target: TargetSpec, det: Detection) -> bool:
     """A pose needs points spread over two directions of the target (partial boards)."""
-    obj = target.object_points()[det.ids][:, :2]
+    obj = det.object_points(target)[:, :2]
     if len(obj) < 4:
         return False
     sv = np.linalg.svd(obj - obj.mean(axis=0), compute_uv=False)
@@ -385,14 +377,15 @@ def calibrate_detections(target: TargetSpec, views: list[StereoView], *,
     x = starts[int(np.argmin([_cost(ba, s) for s in starts]))]
     initial = ba.residual_stats(x)
     ba, views, x, result = _adjust(ba, views, x, settings, offered, rejected)
-    final = ba.residual_stats(x)["stereo"]
+    stats = ba.residual_stats(x)
+    final = stats["stereo"]
     if not np.isfinite(final) or final > settings.max_rms_px:
         raise CalibrationError(
             f"the calibration did not converge to a usable result (stereo RMS {final:.3g} px "
             f"> {settings.max_rms_px} px): check the target size (--rows/--cols/--square) and "
             f"that both cameras show the same target at the same time")
     rig = ba.rig(x, size_l, size_r)
-    report = _report(target, settings, views, rejected, rig, ba, x, result, initial,
+    report = _report(target, settings, views, rejected, rig, ba, x, stats, result, initial,
                      left, right, cv_stereo_rms, offered)
     return StereoCalibration(rig, report)
 
@@ -544,7 +537,7 @@ def _calibrate_camera(target: TargetSpec, dets: list[Detection], size, flags) ->
 
 def _pose_matrix(rvec, tvec) -> np.ndarray:
     T = np.eye(4)
-    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, float).reshape(3, 1))[0]
+    T[:3, :3] = rodrigues(rvec)
     T[:3, 3] = np.ravel(tvec)
     return T
 
@@ -776,8 +769,7 @@ class _BundleAdjustment:
         ((Kl, dl), (Kr, dr)), rs, ts, _ = self.unpack(x)
         left = CameraModel(Kl, dl, int(size_l[0]), int(size_l[1]), name="left")
         right = CameraModel(Kr, dr, int(size_r[0]), int(size_r[1]), name="right")
-        R = cv2.Rodrigues(rs.reshape(3, 1))[0]
-        return StereoRig.from_extrinsics(left, right, R, ts)
+        return StereoRig.from_extrinsics(left, right, rodrigues(rs), ts)
 
 
 def _polygon_centroids(poly: np.ndarray) -> np.ndarray:
@@ -799,25 +791,12 @@ def _rms(errors: np.ndarray) -> float:
 
 def epipolar_errors(rig: StereoRig, views: list[StereoView]) -> np.ndarray:
     """Symmetric distance (px) of every corner seen in both images from its epipolar line."""
-    F = rig.fundamental_matrix()
     out = []
     for v in views:
         _, il, ir = np.intersect1d(v.left.ids, v.right.ids, return_indices=True)
-        if len(il) == 0:
-            continue
-        xl = _homogeneous(rig.left.undistort_pixels(v.left.corners[il]))
-        xr = _homogeneous(rig.right.undistort_pixels(v.right.corners[ir]))
-        lines_r = xl @ F.T     # epipolar lines in the right image
-        lines_l = xr @ F       # ... and in the left image
-        alg = np.sum(xr * lines_r, axis=1)
-        dr = np.abs(alg) / np.hypot(lines_r[:, 0], lines_r[:, 1])
-        dl = np.abs(alg) / np.hypot(lines_l[:, 0], lines_l[:, 1])
-        out.append(0.5 * (dl + dr))
+        if len(il):
+            out.append(epipolar_distance(rig, v.left.corners[il], v.right.corners[ir]))
     return np.concatenate(out) if out else np.zeros(0)
-
-
-def _homogeneous(p: np.ndarray) -> np.ndarray:
-    return np.column_stack([p, np.ones(len(p))])
 
 
 def _uncertainty(ba: _BundleAdjustment, x: np.ndarray) -> dict:
@@ -852,7 +831,7 @@ def _planar_section(rig: StereoRig, ba: _BundleAdjustment, x: np.ndarray, views)
     """Seed 000's planar-rig parameters, taking the first used view's target as the specimen."""
     pose = ba.unpack(x)[3][0]
     try:
-        params = planar_parameters(rig, cv2.Rodrigues(pose[:3].reshape(3, 1))[0], pose[3:])
+        params = planar_parameters(rig, rodrigues(pose[:3]), pose[3:])
     except CalibrationError as exc:
         return {"applicable": False, "reason": str(exc), "plane_from_view": views[0].label}
     out = params.to_dict()
@@ -860,9 +839,9 @@ def _planar_section(rig: StereoRig, ba: _BundleAdjustment, x: np.ndarray, views)
     return out
 
 
-def _report(target, settings, views, rejected, rig, ba, x, result: LMResult | None, initial,
-            left: _CameraInit, right: _CameraInit, cv_stereo_rms, offered) -> dict:
-    stats = ba.residual_stats(x)
+def _report(target, settings, views, rejected, rig, ba, x, stats: dict,
+            result: LMResult | None, initial, left: _CameraInit, right: _CameraInit,
+            cv_stereo_rms, offered) -> dict:
     epi = epipolar_errors(rig, views)
     ba_info = {"enabled": settings.bundle_adjustment,
                "initial_rms_px": initial["stereo"], "final_rms_px": stats["stereo"]}

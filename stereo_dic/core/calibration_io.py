@@ -189,26 +189,30 @@ def camera_yaml_text(record: CameraRecord) -> str:
             + _matrix_yaml("projection_matrix", 3, 4, record.P))
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
-    # a unique temporary name in the same folder, then an atomic rename: a failure (or a
-    # concurrent writer) never leaves a partial file under the real name
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write ``text`` (UTF-8) through a temporary file in the same folder and a rename.
+
+    The temporary name is unique and the rename atomic, so a failure (or a concurrent
+    writer) never leaves a partial file under the real name. Returns the path.
+    """
+    path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "w", encoding="utf8") as f:
             f.write(text)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; a calibration is for everyone
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; these files are for everyone
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    return path
 
 
 def write_camera_yaml(path: str | Path, record: CameraRecord) -> Path:
     """Validate, then write atomically (temporary file, then rename); returns the path."""
     path = Path(path)
     validate_record(record, source=str(path))
-    _write_text_atomic(path, camera_yaml_text(record))
-    return path
+    return write_text_atomic(path, camera_yaml_text(record))
 
 
 def _yaml_matrix(doc: dict, key: str, shape: tuple[int, int] | None, source: str,
@@ -248,8 +252,6 @@ def read_camera_yaml(path: str | Path) -> CameraRecord:
         width, height = int(doc["image_width"]), int(doc["image_height"])
     except (KeyError, TypeError, ValueError, OverflowError):
         raise InputError(f"{source}: image_width and image_height must be integers") from None
-    if not (0 < width < 2 ** 31 and 0 < height < 2 ** 31):
-        raise InputError(f"{source}: image size {width}x{height} must be positive")
     K = _yaml_matrix(doc, "camera_matrix", (3, 3), source).reshape(3, 3)
     record = CameraRecord(
         width, height, K, _yaml_matrix(doc, "distortion_coefficients", None, source),

@@ -28,7 +28,7 @@ import numba
 import numpy as np
 from numba import njit
 
-from stereo_dic.core.interpolation import interpolate
+from stereo_dic.core.interpolation import interpolate, node_gradients, prepare_image
 
 OK = 0
 NOT_CONVERGED = 1
@@ -567,10 +567,7 @@ class ReferenceSubsets:
     """
 
     def __init__(self, image: np.ndarray, points: np.ndarray, *, subset_size: int,
-                 interpolation: str, order: int, solver: int,
-                 usable: np.ndarray | None = None) -> None:
-        from stereo_dic.core.interpolation import node_gradients, prepare_image
-
+                 interpolation: str, order: int, solver: int) -> None:
         img = np.asarray(image)
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         self.points = pts
@@ -586,8 +583,6 @@ class ReferenceSubsets:
         cy = c[:, 1].astype(np.int64)
         # Subset (and the 1-pixel gradient stencil) must lie in the image.
         fits = finite & (cx - h >= 1) & (cy - h >= 1) & (cx + h <= cols - 2) & (cy + h <= rows - 2)
-        if usable is not None:
-            fits &= np.asarray(usable, dtype=bool)
         self.offset = np.where(finite[:, None], pts - c, 0.0)
         self.cx = np.where(fits, cx, -1)
         self.cy = np.where(fits, cy, -1)

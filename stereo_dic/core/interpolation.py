@@ -21,9 +21,6 @@ from stereo_dic.errors import InputError
 
 INTERPOLATIONS = ("bspline", "keys", "bilinear")
 INTERP_CODE = {name: i for i, name in enumerate(INTERPOLATIONS)}
-# Pixels an interpolation stencil reaches beyond the floor of the sample position.
-STENCIL_BEFORE = 1
-STENCIL_AFTER = 2
 # Extra pixels prefiltered around the requested region so the recursion has settled
 # (|pole|^12 ~ 1.4e-7 of the grey value).
 PREFILTER_MARGIN = 12

@@ -6,7 +6,6 @@ Everything refused raises ``InputError`` with a message that names the value and
 """
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -187,8 +186,7 @@ def _kind(v: Any) -> type | None:
 def _check_scalar(v: Any, name: str, source: str) -> None:
     if type(v) is int and not -(2 ** 63) <= v < 2 ** 63:
         raise InputError(f"{source}: parameter {name} = {v} does not fit in a 64-bit integer")
-    if type(v) is float and math.isnan(v):
-        return  # NaN is a valid double parameter; the node's range check refuses it if needed
+    # NaN passes: a valid double parameter; the node's range check refuses it if needed
 
 
 def load_params_file(path: str | Path | None) -> dict[str, dict[str, Any]]:
@@ -292,7 +290,7 @@ class StaleWatch:
     per stream silent for more than ``timeout_s`` of that clock.
     """
 
-    def __init__(self, names: tuple[str, ...], *, timeout_s: float = 2.0) -> None:
+    def __init__(self, names: tuple[str, ...], *, timeout_s: float = STALE_TIMEOUT_S) -> None:
         if timeout_s <= 0:
             raise InputError(f"stale timeout must be positive, got {timeout_s}")
         self.names = tuple(names)

@@ -127,10 +127,6 @@ def _parabola(score: np.ndarray, bx: int, by: int) -> tuple[float, float]:
     return float(np.clip(sx, -0.5, 0.5)), float(np.clip(sy, -0.5, 0.5))
 
 
-def default_regions() -> int:
-    return icgn.threads()
-
-
 @dataclass(frozen=True)
 class SeedParams:
     """Knobs of the cold start (taken from TrackerSettings)."""
@@ -162,10 +158,10 @@ class Solution:
         return (self.status == icgn.OK) & (self.zncc >= zncc_min)
 
 
-def _kernel_common(subsets: icgn.ReferenceSubsets, prepared: PreparedImage, mode: int,
+def _kernel_common(subsets: icgn.ReferenceSubsets, prepared: PreparedImage,
                    max_iterations: int, tol: float) -> tuple:
     return (*subsets.kernel_args(), prepared.coef, prepared.x0, prepared.y0, subsets.half,
-            subsets.order, mode, subsets.solver, max_iterations, tol)
+            subsets.order, prepared.mode, subsets.solver, max_iterations, tol)
 
 
 def refine(subsets: icgn.ReferenceSubsets, prepared: PreparedImage, sol: Solution,
@@ -173,7 +169,7 @@ def refine(subsets: icgn.ReferenceSubsets, prepared: PreparedImage, sol: Solutio
     """IC-GN for the points ``idx`` from their current warps in ``sol`` (parallel)."""
     if idx.size == 0:
         return
-    common = _kernel_common(subsets, prepared, prepared.mode, max_iterations, tol)
+    common = _kernel_common(subsets, prepared, max_iterations, tol)
     icgn.run_parallel(icgn.solve_points, [
         (part, sol.warps, *common, sol.zncc, sol.iterations, sol.status)
         for part in icgn.chunks(np.asarray(idx, dtype=np.int64))])
@@ -187,7 +183,7 @@ def propagate(subsets: icgn.ReferenceSubsets, prepared: PreparedImage, sol: Solu
     n_regions = int(region.max()) + 1 if region.size else 0
     if n_regions <= 0 or not sources.any():
         return
-    common = _kernel_common(subsets, prepared, prepared.mode, max_iterations, tol)
+    common = _kernel_common(subsets, prepared, max_iterations, tol)
     region = np.ascontiguousarray(region, dtype=np.int64)
     icgn.run_parallel(icgn.propagate, [
         (rg, region, sources, tried, sol.warps, *common, zncc_min, neighbours[0],
@@ -211,7 +207,7 @@ def cold_start(subsets: icgn.ReferenceSubsets, ref_image: np.ndarray, cur_image:
     sol = Solution.empty(n)
     if not usable.any():
         return sol
-    n_regions = params.regions or default_regions()
+    n_regions = params.regions or icgn.threads()
     region = split_regions(subsets.points, usable, n_regions)
     if texture is None:
         texture = np.minimum(subsets.sum_gx2, subsets.sum_gy2)

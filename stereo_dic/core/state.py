@@ -22,13 +22,14 @@ holds exactly the same reference as the original one.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
 import os
 import shutil
 import tempfile
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -130,15 +131,12 @@ def save_reference_state(state_dir: str | Path, *, left_image: np.ndarray, point
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    old = _current_dir_name(root)
     (root / PROGRESS).unlink(missing_ok=True)  # progress belongs to the previous reference
     _write_atomic(root / CURRENT, json.dumps({"format": FORMAT, "version": VERSION,
                                               "dir": final.name, "fingerprint": fingerprint}))
     _fsync_dir(root)
-    if old and old != final.name:
-        shutil.rmtree(root / old, ignore_errors=True)
-    _remove_leftovers(root, keep=final.name)
-    return _with(state, fingerprint=fingerprint)
+    _remove_leftovers(root, keep=final.name)  # the previous ref-* folder too
+    return replace(state, fingerprint=fingerprint)
 
 
 def save_progress(state_dir: str | Path, state: ReferenceState, *, stamp_ns: int,
@@ -170,8 +168,6 @@ def clear_state(state_dir: str | Path) -> None:
     for name in (CURRENT, PROGRESS):
         (root / name).unlink(missing_ok=True)
     if root.is_dir():
-        for p in root.glob("ref-*"):
-            shutil.rmtree(p, ignore_errors=True)
         _remove_leftovers(root, keep="")
 
 
@@ -220,7 +216,7 @@ def load_reference_state(state_dir: str | Path) -> ReferenceState:
     if recomputed != manifest["fingerprint"]:
         raise InputError(f"reference state {root} is corrupt: its fingerprint does not match "
                          f"its contents; {hint}")
-    return _validated(_with(state, fingerprint=recomputed), f"reference state {root}")
+    return _validated(replace(state, fingerprint=recomputed), f"reference state {root}")
 
 
 def load_progress(state_dir: str | Path, state: ReferenceState) -> Progress | None:
@@ -284,11 +280,6 @@ def same_rig(a: StereoRig, b: StereoRig, *, rtol: float = 1e-9) -> bool:
 
 # ---------------------------------------------------------------- internals
 
-def _with(state: ReferenceState, **changes) -> ReferenceState:
-    from dataclasses import replace
-    return replace(state, **changes)
-
-
 def _validated(s: ReferenceState, what: str) -> ReferenceState:
     def bad(reason: str) -> InputError:
         return InputError(f"{what}: {reason}")
@@ -326,7 +317,6 @@ def _image_file(img: np.ndarray, stem: str) -> tuple[str, bytes]:
         if not ok:
             raise InputError(f"OpenCV cannot encode the {stem} reference image as PNG")
         return f"{stem}.png", buf.tobytes()
-    import io
     bio = io.BytesIO()
     np.save(bio, np.ascontiguousarray(img), allow_pickle=False)
     return f"{stem}.npy", bio.getvalue()
@@ -334,7 +324,6 @@ def _image_file(img: np.ndarray, stem: str) -> tuple[str, bytes]:
 
 def _write_contents(folder: Path, s: ReferenceState) -> dict[str, str]:
     """Write every content file; returns {role: relative path} (hashes go to the manifest)."""
-    import io
     files: dict[str, str] = {}
     for role, img in (("left", s.left_image), ("right", s.right_image)):
         if img is not None:
@@ -352,16 +341,12 @@ def _write_contents(folder: Path, s: ReferenceState) -> dict[str, str]:
     (folder / _ARRAYS).write_bytes(bio.getvalue())
     files["arrays"] = _ARRAYS
     if s.rig is not None:
-        _write_calibration_yaml(folder / "calibration", s.rig)
+        # ROS camera_calibration_parsers files, for people and ROS tools (the exact numbers
+        # the state is loaded from are in the manifest)
+        save_calibration_dir(folder / "calibration", s.rig)
         files["calibration_left"] = "calibration/left.yaml"
         files["calibration_right"] = "calibration/right.yaml"
     return {role: f"{rel}:{_sha256(folder / rel)}" for role, rel in files.items()}
-
-
-def _write_calibration_yaml(folder: Path, rig: StereoRig) -> None:
-    """The calibration in use, as ROS camera_calibration_parsers files (for people and ROS
-    tools; the exact numbers the state is loaded from are in the manifest)."""
-    save_calibration_dir(folder, rig)
 
 
 def _file_digests(files: Mapping[str, str]) -> dict[str, str]:
@@ -471,13 +456,6 @@ def _check_format(doc: Mapping, path: Path, hint: str) -> None:
         raise InputError(f"{path} has state format version {doc.get('version')!r}, this "
                          f"stereo_dic reads version {VERSION}; resume with the version that "
                          f"wrote it, or {hint}")
-
-
-def _current_dir_name(root: Path) -> str:
-    try:
-        return str(json.loads((root / CURRENT).read_text(encoding="utf8")).get("dir", ""))
-    except (OSError, ValueError, AttributeError):
-        return ""
 
 
 def _remove_leftovers(root: Path, *, keep: str) -> None:

@@ -173,14 +173,15 @@ def textured_subsets(image: np.ndarray, points, subset_size: int, *, strip: int 
                            borderType=cv2.BORDER_REPLICATE)
         return np.sqrt(np.maximum(m2 - m * m, 0.0))
 
-    def local_std(w: int, hgt: int, dx: int, dy: int) -> np.ndarray:
-        return std_map(w, hgt)[c[inside, 1] + dy, c[inside, 0] + dx]
+    def at(std: np.ndarray, dx: int, dy: int) -> np.ndarray:
+        return std[c[inside, 1] + dy, c[inside, 0] + dx]
 
     k = subset_size
     edge = h - strip // 2
-    full = local_std(k, k, 0, 0)
-    strips = np.min([local_std(strip, k, -edge, 0), local_std(strip, k, edge, 0),
-                     local_std(k, strip, 0, -edge), local_std(k, strip, 0, edge)], axis=0)
+    full = at(std_map(k, k), 0, 0)
+    tall, wide = std_map(strip, k), std_map(k, strip)  # each map serves two strips
+    strips = np.min([at(tall, -edge, 0), at(tall, edge, 0),
+                     at(wide, 0, -edge), at(wide, 0, edge)], axis=0)
     level = float(np.percentile(std_map(7, 7), 90))
     out[inside] = (full >= min_relative_std * level) & (strips >= min_relative_std * level)
     return out

@@ -220,7 +220,8 @@ def window_gradients(channels: np.ndarray, mask: np.ndarray, *, window: int, ord
     # coefficients = the derivatives at the centre) are computed once.
     M_full = _full_window_normal_matrix(s, basis) * window ** 2
     full = ok & (count == window ** 2)
-    coef_rows = np.linalg.inv(M_full)[1:3, :]
+    M_full_inv = np.linalg.inv(M_full)
+    coef_rows = M_full_inv[1:3, :]
     grad[full] = np.einsum("ab,nbk->nka", coef_rows, rhs[full])
     # Windows with holes or cut by the grid's edge: one small solve each, if well-conditioned.
     idx = np.nonzero(ok & ~full)
@@ -231,7 +232,7 @@ def window_gradients(channels: np.ndarray, mask: np.ndarray, *, window: int, ord
                 M[:, a, b] = moments[(p1 + p2, q1 + q2)][idx]
         Minv = _batched_inverse(M)
         good = _reciprocal_condition(M, Minv) >= _MIN_RELATIVE_RCOND * _reciprocal_condition(
-            M_full, np.linalg.inv(M_full))
+            M_full, M_full_inv)
         ok[idx[0][~good], idx[1][~good]] = False
         idx = (idx[0][good], idx[1][good])
         coef = Minv[good][:, 1:3, :] @ rhs[idx]  # (n, 2, k)

@@ -308,11 +308,6 @@ class TargetDetector:
         return None
 
 
-def detect_target(target: TargetSpec, image: np.ndarray) -> Detection | None:
-    """One-off detection (build a ``TargetDetector`` to detect in many images)."""
-    return TargetDetector(target).detect(image)
-
-
 def grid_is_regular(points: np.ndarray, pattern_size: tuple[int, int], *,
                     tolerance: float = 0.2) -> bool:
     """False when a point of a full (cols, rows) grid breaks the rows or columns.
@@ -450,7 +445,7 @@ def _mirrored(det: Detection, target: TargetSpec) -> bool:
     y down the rows), so on the image the row direction turned to the column direction must
     turn clockwise (positive in x-right, y-down image coordinates).
     """
-    obj = target.object_points()[det.ids][:, :2]
+    obj = det.object_points(target)[:, :2]
     H, _ = cv2.findHomography(obj, det.corners, 0)
     if H is None:
         return False

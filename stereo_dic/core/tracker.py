@@ -149,10 +149,6 @@ class TrackerSettings:
     def order(self) -> int:
         return icgn.ORDER_CODE[self.shape_function]
 
-    @property
-    def n_params(self) -> int:
-        return 6 if self.shape_function == "affine" else 12
-
 
 def _is_int(v) -> bool:
     return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
@@ -251,7 +247,6 @@ class Tracker:
         self._outlier_nb = (_grid_neighbours8(self.grid_shape) if self.grid_shape is not None
                             else _csr_to_dense(self.neighbours))
         self.noise_std = estimate_noise(img)
-        self.reference_image = img
         self._original_image = img
         # Accumulated state: warp original -> current reference at the original points, the
         # reference points in the current reference, alive = still followed.
@@ -307,7 +302,9 @@ class Tracker:
         """
         s = self.settings
         sub = self._subsets
-        sigma = max(estimate_noise(raw), _noise_floor(raw))
+        # Unsmoothed, set_reference has already estimated the noise of this very image.
+        raw_noise = self.noise_std if s.smoothing_sigma <= 0 else estimate_noise(raw)
+        sigma = max(raw_noise, _noise_floor(raw))
         gain_x, gain_y = self._noise_gradient_gain()
         area = (2 * sub.half + 1) ** 2
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -427,8 +424,8 @@ class Tracker:
             prepared = self._prepare(img, reach, alive, extra=s.seed_search_radius)
             params = seeding.SeedParams(
                 per_region=s.seeds_per_region, search_radius=s.seed_search_radius,
-                zncc_min=s.seed_zncc_min, regions=s.seed_regions, accept_zncc=s.zncc_min, **{
-                    "max_iterations": s.max_iterations, "tol": s.convergence_tol})
+                zncc_min=s.seed_zncc_min, regions=s.seed_regions, accept_zncc=s.zncc_min,
+                max_iterations=s.max_iterations, tol=s.convergence_tol)
             sol = seeding.cold_start(sub, self.reference_image, img, prepared, alive,
                                      self.neighbours, predicted, params,
                                      components=self._components, texture=self.texture)
@@ -607,7 +604,7 @@ def _check_image(image: np.ndarray) -> np.ndarray:
     if img.ndim != 2:
         raise InputError(f"the tracker takes 2D grey images, got shape {img.shape}")
     if img.dtype not in (np.uint8, np.uint16, np.float32, np.float64):
-        raise InputError(f"image dtype must be uint8, uint16 or float32, got {img.dtype}")
+        raise InputError(f"image dtype must be uint8, uint16, float32 or float64, got {img.dtype}")
     return np.ascontiguousarray(img)
 
 

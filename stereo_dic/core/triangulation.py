@@ -30,6 +30,15 @@ def _as_points(a, name: str) -> np.ndarray:
     return pts
 
 
+def _as_pair(left_px, right_px) -> tuple[np.ndarray, np.ndarray]:
+    left_px = _as_points(left_px, "left_px")
+    right_px = _as_points(right_px, "right_px")
+    if len(left_px) != len(right_px):
+        raise InputError(f"left and right point counts differ ({len(left_px)} vs "
+                         f"{len(right_px)}); pass the same points of interest to both")
+    return left_px, right_px
+
+
 def _normalised(camera, pixels: np.ndarray, undistorted: bool) -> np.ndarray:
     """Pixels -> ideal normalised coordinates (x/z, y/z); NaN rows stay NaN."""
     out = np.full(pixels.shape, np.nan)
@@ -119,11 +128,7 @@ def triangulate(rig: StereoRig, left_px, right_px, *,
     optical frame and the RMS reprojection error per point over both cameras (ideal pixels).
     Rows with a NaN in either input, or that triangulate behind a camera, are NaN.
     """
-    left_px = _as_points(left_px, "left_px")
-    right_px = _as_points(right_px, "right_px")
-    if len(left_px) != len(right_px):
-        raise InputError(f"left and right point counts differ ({len(left_px)} vs "
-                         f"{len(right_px)}); pass the same points of interest to both")
+    left_px, right_px = _as_pair(left_px, right_px)
     return _triangulate_normalised(rig, _normalised(rig.left, left_px, undistorted),
                                    _normalised(rig.right, right_px, undistorted))
 
@@ -160,8 +165,7 @@ def epipolar_distance(rig: StereoRig, left_px, right_px, *, undistorted: bool = 
     in ideal (undistorted) pixels. ``signed=True`` keeps the sign of x_r^T F x_l, which lets
     a caller tell a systematic shift (a moved camera) from random matching noise.
     """
-    left_px = _as_points(left_px, "left_px")
-    right_px = _as_points(right_px, "right_px")
+    left_px, right_px = _as_pair(left_px, right_px)
     return _epipolar_normalised(rig, _normalised(rig.left, left_px, undistorted),
                                 _normalised(rig.right, right_px, undistorted), signed)
 
@@ -286,11 +290,9 @@ class StereoReconstructor:
     def _triangulate(self, left_px, right_px, valid):
         """xyz, reprojection error, ok and the signed epipolar distances (one undistortion
         per camera for both)."""
-        if len(left_px) != len(right_px):
-            raise InputError(f"left and right point counts differ ({len(left_px)} vs "
-                             f"{len(right_px)}); pass the same points of interest to both")
+        left_px, right_px = _as_pair(left_px, right_px)
         nl = _normalised(self.rig.left, left_px, False)
-        nr = _normalised(self.rig.right, _as_points(right_px, "right_px"), False)
+        nr = _normalised(self.rig.right, right_px, False)
         xyz, err = _triangulate_normalised(self.rig, nl, nr)
         epi = _epipolar_normalised(self.rig, nl, nr, True)
         xyz = xyz @ self._left_turn  # current left frame -> the reference's (R^T x, rows)

@@ -91,23 +91,16 @@ class Frame:
 
 def _collect(results_bag: Path, namespace: str) -> Iterator[tuple[int, dict[str, object]]]:
     """(header stamp ns, {relative topic: PointCloud2}) per frame, in stamp order."""
-    from stereo_dic.ros.bag import bag_topics, read_messages
+    from stereo_dic.ros.bag import read_result_clouds
 
-    names = {topics.absolute(rel, namespace): rel for rel in SOURCES}
-    in_bag = bag_topics(results_bag)
-    present = [t for t in names if t in in_bag]
-    if not present:
-        raise BagError(f"bag {results_bag} holds none of the result topics "
-                       f"{', '.join(names)}; is it the results of `stereo-dic process` "
-                       f"(namespace {namespace})?")
     pending: dict[int, dict[str, object]] = {}
     done_before = -1  # stamps up to this were emitted already
-    for topic, _, msg in read_messages(results_bag, present):
-        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+    for role, stamp, msg in read_result_clouds(results_bag, namespace=namespace):
+        topic = topics.RESULT_TOPICS[role]
         if stamp <= done_before:
             raise BagError(f"bag {results_bag}: a {topic} message of stamp {stamp} ns arrived "
                            f"after {_PENDING_STAMPS} later frames; the bag is out of order")
-        pending.setdefault(stamp, {})[names[topic]] = msg
+        pending.setdefault(stamp, {})[topic] = msg
         while len(pending) > _PENDING_STAMPS:
             oldest = min(pending)
             done_before = oldest
@@ -203,6 +196,7 @@ class _OutputDir:
         try:
             with os.fdopen(fd, "wb") as fh:
                 fh.write(data)
+            os.chmod(tmp, 0o644)  # mkstemp makes it owner-only; exports are for sharing
             os.replace(tmp, target)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)

@@ -313,28 +313,19 @@ def find_calibration(root: Path, summary: dict[str, Any]) -> dict[str, Any] | No
 def _read_series(bag: Path, namespace: str) -> tuple[dict[str, CloudSeries], np.ndarray | None]:
     """Thin bag layer: result clouds as arrays, plus the first left image if recorded."""
     from stereo_dic.ros import topics
-    from stereo_dic.ros.bag import bag_topics, read_messages
-    from stereo_dic.ros.image import stamp_to_ns
+    from stereo_dic.ros.bag import bag_topics, read_result_clouds
     from stereo_dic.ros.pointcloud import cloud_grid_shape, cloud_to_arrays
 
-    names = {"left_track": topics.REL_LEFT_TRACK, "right_track": topics.REL_RIGHT_TRACK,
-             "points": topics.REL_POINTS, "strain": topics.REL_STRAIN,
-             "strain2d": topics.REL_STRAIN2D}
-    role_of = {topics.absolute(rel, namespace): role for role, rel in names.items()}
     image_topic = topics.absolute(topics.REL_LEFT_IMAGE, namespace)
     present = bag_topics(bag)
-    wanted = [t for t in role_of if t in present]
-    if not wanted:
-        raise BagError(f"results bag {bag} has none of the result topics "
-                       f"{', '.join(role_of)}; it has: {', '.join(sorted(present)) or 'none'}")
-    rows: dict[str, list[tuple[int, dict[str, np.ndarray]]]] = {role_of[t]: [] for t in wanted}
+    clouds = read_result_clouds(bag, namespace=namespace, present=present)
+    rows: dict[str, list[tuple[int, dict[str, np.ndarray]]]] = {}
     shapes: dict[str, tuple[int, int] | None] = {}
     reference = _first_image(bag, image_topic) if image_topic in present else None
-    for topic, _, msg in read_messages(bag, wanted):
-        role = role_of[topic]
-        rows[role].append((stamp_to_ns(msg.header.stamp), cloud_to_arrays(msg)))
+    for role, stamp, msg in clouds:
+        rows.setdefault(role, []).append((stamp, cloud_to_arrays(msg)))
         shapes.setdefault(role, cloud_grid_shape(msg))
-    series = {role: _stack(role, r, shapes.get(role)) for role, r in rows.items() if r}
+    series = {role: _stack(role, r, shapes.get(role)) for role, r in rows.items()}
     if not series:
         raise BagError(f"results bag {bag} holds no result messages")
     return series, reference

@@ -243,6 +243,26 @@ def read_messages(path: str | Path, topics: Iterable[str] | None = None
         yield topic, stamp, raw_to_message(raw, msgtype)
 
 
+def read_result_clouds(path: str | Path, *, namespace: str = names.NAMESPACE,
+                       present: dict[str, tuple[str, int]] | None = None
+                       ) -> Iterator[tuple[str, int, Any]]:
+    """(role, header stamp ns, PointCloud2) of every result-topic message, in bag time order.
+
+    Roles are the keys of ``topics.RESULT_TOPICS``; ``present``: the bag's ``bag_topics``
+    when the caller has them already. BagError when the bag has none of the result topics.
+    """
+    role_of = {names.absolute(rel, namespace): role for role, rel in names.RESULT_TOPICS.items()}
+    present = bag_topics(path) if present is None else present
+    wanted = [t for t in role_of if t in present]
+    if not wanted:
+        raise BagError(f"bag {path} holds none of the result topics {', '.join(role_of)}; it "
+                       f"has: {', '.join(sorted(present)) or 'none'}; is it the results of "
+                       f"`stereo-dic process` (namespace {namespace})?")
+    # checked here, not on the first next(): callers get the BagError before reading anything
+    return ((role_of[topic], stamp_to_ns(msg.header.stamp), msg)
+            for topic, _, msg in read_messages(path, wanted))
+
+
 def iter_stereo_pairs(path: str | Path, *, left_topic: str = names.LEFT_IMAGE,
                       right_topic: str = names.RIGHT_IMAGE, slop_s: float = 0.0,
                       queue_size: int = 10) -> Iterator[tuple[int, Any, Any]]:

@@ -15,6 +15,12 @@ REL_POINTS = "dic/points"
 REL_STRAIN = "dic/strain"
 REL_STRAIN2D = "left/dic/strain2d"
 
+#: role -> relative name of each result topic that `stereo-dic process` records
+RESULT_TOPICS: dict[str, str] = {
+    "points": REL_POINTS, "strain": REL_STRAIN, "strain2d": REL_STRAIN2D,
+    "left_track": REL_LEFT_TRACK, "right_track": REL_RIGHT_TRACK,
+}
+
 
 def absolute(relative: str, namespace: str = NAMESPACE) -> str:
     """Resolve a relative topic name against a namespace ('/stereo' + 'left/image_raw')."""
