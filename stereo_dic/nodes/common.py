@@ -33,7 +33,6 @@ from rclpy.qos_overriding_options import QoSOverridingOptions
 from stereo_dic.errors import StereoDicError
 from stereo_dic.nodes import diagnostics
 from stereo_dic.nodes.parameters import ParamSpec, declare, values
-from stereo_dic.ros.image import stamp_to_ns
 
 NAMESPACE = "/stereo"
 DIAGNOSTICS_TOPIC = "/diagnostics"
@@ -142,7 +141,7 @@ def now_s() -> float:
 def stamp_age_s(node: Node, stamp) -> float:
     """Wall-clock age of a header stamp (the live latency); NaN when clocks are unrelated."""
     now = node.get_clock().now().nanoseconds
-    age = (now - stamp_to_ns(stamp)) / 1e9
+    age = (now - (int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec))) / 1e9
     return age if 0 <= age < 60 else float("nan")
 
 

@@ -175,7 +175,6 @@ def run_processes(specs: Sequence[NodeSpec], *, params_file: str | None = None,
                   namespace: str = NAMESPACE) -> int:
     """Start one process per node and wait; Ctrl-C (or SIGTERM) stops them all."""
     import signal
-    import time
 
     def interrupt(signum, frame):
         raise KeyboardInterrupt
@@ -187,6 +186,7 @@ def run_processes(specs: Sequence[NodeSpec], *, params_file: str | None = None,
             for p in procs:
                 if p.poll() is not None:
                     raise RuntimeError(f"node process {p.args[2]} exited with {p.returncode}")
+            import time
             time.sleep(0.5)
     except KeyboardInterrupt:
         return 0

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from stereo_dic.errors import BagError, InputError, StereoDicError
-from stereo_dic.nodes import clouds, graph
+from stereo_dic.nodes import graph
 from stereo_dic.nodes.common import DIAGNOSTICS_TOPIC, NAMESPACE
 from stereo_dic.ros import topics
 from stereo_dic.ros.image import stamp_to_ns
@@ -184,6 +184,7 @@ class _Recorder:
         return self.frames[stamp]
 
     def _frame_cloud(self, stamp: int, msg) -> None:
+        from stereo_dic.nodes import clouds
         rec = self.record(stamp)
         if self.stereo:
             a, _ = clouds.read(msg, ("dz",))
@@ -196,6 +197,7 @@ class _Recorder:
             rec.mean_zncc = float(z.mean()) if z.size else math.nan
 
     def _strain_cloud(self, stamp: int, msg) -> None:
+        from stereo_dic.nodes import clouds
         a, _ = clouds.read(msg, ("e1",))
         e1 = a["e1"][a["valid"]]
         self.record(stamp).max_e1 = float(e1.max()) if e1.size else math.nan

@@ -101,11 +101,10 @@ def values(node, specs: Iterable[ParamSpec]) -> dict[str, Any]:
 def settings_from(cls, params: Mapping[str, Any], prefix: str = ""):
     """Build a frozen settings dataclass from the parameters named ``prefix + field``."""
     kwargs = {}
-    defaults = cls()
     for f in dataclasses.fields(cls):
         key = prefix + f.name
         if key in params:
-            kwargs[f.name] = _to_field_type(params[key], getattr(defaults, f.name, None))
+            kwargs[f.name] = _to_field_type(params[key], getattr(cls(), f.name, None))
     return cls(**kwargs)
 
 

@@ -191,7 +191,7 @@ def _write_json(path: Path, doc: dict) -> None:
 #   reference, else forget it), ``after_reference(node)`` at the end of ``_start`` (save it),
 #   ``after_frame(node)`` at the end of ``_publish`` (the last frame and its warm start).
 #   stereo_node: ``on_stereo_start(node)`` at the end of __init__, ``after_stereo_reference(
-#   node, left_image, right_image, pending)`` at the end of ``_try_reference``.
+#   node, left_msg, right_msg, pending)`` at the end of ``_try_reference``.
 #
 # Nodes without the two parameters are left alone, so these calls are safe to add anywhere.
 
@@ -297,27 +297,39 @@ def on_stereo_start(node) -> bool:
 def restore_stereo(node, saved) -> None:
     """Give a stereo node the saved reference pair, as ``_try_reference`` would (without
     matching again: the seeds are the saved ones)."""
+    import numpy as np
+
     from stereo_dic.nodes import stereo_node as sn
     if not saved.stereo or saved.rig is None:
         raise InputError("the saved state holds no stereo reference (seeds and calibration); "
                          "start without resume")
     node.rig = saved.rig
-    node.adopt_reference(sn._Reference(saved.reference_stamp_ns, saved.grid_shape,
-                                       saved.points.copy(), saved.right_points.copy(),
-                                       saved.right_valid.copy()))
+    valid = saved.right_valid.copy()
+    node.reference = sn._Reference(saved.reference_stamp_ns, saved.grid_shape,
+                                   saved.points.copy(), saved.right_points.copy(), valid)
+    node._build_reconstructor()
+    node.monitor = sn._new_monitor(node.params)
+    node._image_stats = {}  # what _try_reference resets after a match (rig-health state)
+    node._pairs_since_stats = 0
+    node._tracks["right"].clear()
+    node.pairs.restart(saved.reference_stamp_ns)
     node._pending_reference = None
     node._last_reference_input = None
+    ids = saved.ids if saved.ids is not None else np.arange(len(valid))
+    node._saved_seed_ids = ids
 
 
-def after_stereo_reference(node, left_image, right_image, pending) -> None:
-    """Stereo node: save the reference pair (grey images), its seeds and the calibration."""
+def after_stereo_reference(node, left_msg, right_msg, pending) -> None:
+    """Stereo node: save the reference pair, its seeds and the calibration in use."""
     from stereo_dic.core import state as st
+    from stereo_dic.ros.image import image_to_gray
     folder = state_dir_of(node)
     ref = node.reference
     if folder is None or ref is None:
         return
     st.save_reference_state(
-        folder, left_image=left_image.copy(), right_image=right_image.copy(), points=ref.left_px,
+        folder, left_image=image_to_gray(left_msg).copy(),
+        right_image=image_to_gray(right_msg).copy(), points=ref.left_px,
         grid_shape=ref.grid_shape, valid=ref.valid, reference_stamp_ns=ref.stamp_ns,
         right_points=ref.right_px, right_valid=ref.valid, ids=pending.get("id"), rig=node.rig,
         params=_reference_params(node))

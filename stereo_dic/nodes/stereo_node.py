@@ -26,7 +26,6 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
 
 from stereo_dic.core.safety import STALE_TIMEOUT_S, StaleWatch, check_stereo_images
-from stereo_dic.core.state import same_rig
 from stereo_dic.core.triangulation import OUTPUT_FRAMES, StereoReconstructor
 from stereo_dic.errors import InputError
 from stereo_dic.nodes import clouds, diagnostics, overlays, resume
@@ -145,7 +144,7 @@ def _merge(tiles: list[dict]) -> dict:
                          f"{cols} columns); check every tracker's tile_count")
     out: dict = {"grid_shape": (n // cols, cols)}
     for key in tiles[0]:
-        if key == "grid":
+        if key in ("grid",):
             continue
         merged = np.empty(n, dtype=tiles[0][key].dtype)
         merged[ids] = np.concatenate([t[key] for t in tiles])
@@ -213,8 +212,6 @@ class StereoNode(DicNode):
         self.reference: _Reference | None = None
         self.reconstructor: StereoReconstructor | None = None
         self.monitor = None
-        self._image_stats: dict = {}  # the last image statistics per camera (rig health)
-        self._pairs_since_stats = 0
         self.last_pair_report: dict | None = None
         self._last_reference_input: dict | None = None
         self.pairs = _Pairer(self._on_pair, self.params["sync_slop"], self.health)
@@ -267,7 +264,7 @@ class StereoNode(DicNode):
         self._infos[side] = msg
         if len(self._infos) == 2:
             rig = rig_from_camera_infos(self._infos["left"], self._infos["right"])
-            if self.rig is not None and self.reference is not None and not same_rig(rig, self.rig):
+            if self.rig is not None and self.reference is not None and not _same_rig(rig, self.rig):
                 self.get_logger().warning("camera_info changed after the reference was set; "
                                           "the new calibration applies from the next reference")
                 return
@@ -333,42 +330,37 @@ class StereoNode(DicNode):
         right_msg = self._image_at("right", pending["stamp_ns"])
         if left_msg is None or right_msg is None:
             return
-        left_image, right_image = image_to_gray(left_msg), image_to_gray(right_msg)
         # a pair that does not fit the calibration is refused (counted) and the reference
         # stays pending until a fitting camera_info arrives
-        check_stereo_images(left_image, right_image, self.rig)
+        check_stereo_images(image_to_gray(left_msg), image_to_gray(right_msg), self.rig)
         self._pending_reference = None
         self._last_reference_input = pending
         t0 = now_s()
         left_px = np.c_[pending["x"], pending["y"]]
         valid = pending["valid"].copy()
-        match = _match(left_image, right_image, left_px, self.rig, self.params)
+        match = _match(image_to_gray(left_msg), image_to_gray(right_msg), left_px, self.rig,
+                       self.params)
         right_px = np.asarray(match.right_points, dtype=np.float64).reshape(-1, 2)
         valid &= np.asarray(match.valid, dtype=bool).ravel() & np.all(np.isfinite(right_px), 1)
-        self.adopt_reference(_Reference(pending["stamp_ns"], pending["grid_shape"], left_px,
-                                        right_px, valid))
+        self.reference = _Reference(pending["stamp_ns"], pending["grid_shape"], left_px,
+                                    right_px, valid)
+        self._build_reconstructor()
+        self.monitor = _new_monitor(self.params)
+        self._image_stats: dict = {}
+        self._pairs_since_stats = 0
+        for merger in self._tracks.values():
+            for stamp in [s for s in merger.pending if s < pending["stamp_ns"]]:
+                del merger.pending[stamp]
+        self._tracks["right"].clear()
+        self.pairs.restart(pending["stamp_ns"])
         self.emit("right/dic/seeds", clouds.make(
             pending["stamp"], self._right_frame(right_msg), pending["grid_shape"],
             {"x": right_px[:, 0], "y": right_px[:, 1]}, valid, pending["id"]))
         self.get_logger().info(
             f"reference pair {pending['stamp_ns']}: {int(valid.sum())}/{valid.size} points "
             f"matched in {1e3 * (now_s() - t0):.0f} ms")
-        resume.after_stereo_reference(self, left_image, right_image, pending)  # state_dir
+        resume.after_stereo_reference(self, left_msg, right_msg, pending)  # state_dir
         # left tracks of this reference that arrived early are still queued in the merger
-
-    def adopt_reference(self, ref: _Reference) -> None:
-        """Make ``ref`` the current reference pair (a new match, or one resumed from
-        state_dir): rebuild what depends on it, forget tracks of older references."""
-        self.reference = ref
-        self._build_reconstructor()
-        self.monitor = _new_monitor(self.params)
-        self._image_stats = {}
-        self._pairs_since_stats = 0
-        for merger in self._tracks.values():
-            for stamp in [s for s in merger.pending if s < ref.stamp_ns]:
-                del merger.pending[stamp]
-        self._tracks["right"].clear()
-        self.pairs.restart(ref.stamp_ns)
 
     def _build_reconstructor(self) -> None:
         ref = self.reference
@@ -476,6 +468,14 @@ def _started_from(track: dict, seeds_px: np.ndarray) -> bool:
     expected = seeds_px[ids[ok]].astype(np.float32)
     return bool(np.array_equal(np.c_[track["x"][ok], track["y"][ok]].astype(np.float32),
                                expected))
+
+
+def _same_rig(a, b) -> bool:
+    pairs = [(a.left.K, b.left.K), (a.right.K, b.right.K), (a.R, b.R), (a.T, b.T)]
+    if a.left.dist.shape != b.left.dist.shape or a.right.dist.shape != b.right.dist.shape:
+        return False
+    pairs += [(a.left.dist, b.left.dist), (a.right.dist, b.right.dist)]
+    return all(np.allclose(x, y, rtol=1e-9, atol=1e-12) for x, y in pairs)
 
 
 def _new_monitor(params):

@@ -100,8 +100,7 @@ class StrainNode(DicNode):
                                                         "von_mises")})
         self.emit(topic, clouds.make(msg.header.stamp, msg.header.frame_id, grid, floats, valid,
                                      ids))
-        processing = now_s() - t0
-        self.health.frame_done(processing_s=processing, latency_s=processing,
+        self.health.frame_done(processing_s=now_s() - t0, latency_s=now_s() - t0,
                                valid_fraction=valid_fraction(valid))
 
 

@@ -135,7 +135,6 @@ class TrackerNode(DicNode):
         self.ids: np.ndarray | None = None
         self.tile_shape: tuple[int, int] | None = None
         self.reference_stamp_ns: int | None = None
-        self._last_stamp_ns: int | None = None  # of the last frame published
         self._pending_seeds = None
         self._images: deque[Image] = deque(maxlen=MAX_BUFFERED_IMAGES)
         self._want_reset = True
@@ -248,7 +247,7 @@ class TrackerNode(DicNode):
         self._publish(msg, guarded_track(tracker, image), t0)
 
     def _track(self, msg: Image) -> None:
-        last = self._last_stamp_ns if self._last_stamp_ns is not None else self.reference_stamp_ns
+        last = getattr(self, "_last_stamp_ns", self.reference_stamp_ns)
         if last is not None and stamp_to_ns(msg.header.stamp) <= last:
             self.health.dropped()
             return  # not newer than the last frame done (repeated or late): never twice
