@@ -52,7 +52,8 @@ def test_a_cloud_claiming_1e10_points_is_refused_before_allocating():
                       fields=[PointField(name="x", offset=0, datatype=PointField.FLOAT32,
                                          count=1)])
     msg.data = array.array("B", bytes(64))
-    with pytest.raises(MessageConversionError, match="bytes"):
+    # the conversion checks the header with the same bound before it reads anything
+    with pytest.raises(MessageConversionError, match="exceeds the limit"):
         cloud_to_arrays(msg)
     assert _peak_bytes(lambda: cloud_to_arrays(msg)) < 1 << 20
     with pytest.raises(InputError, match="exceeds the limit"):

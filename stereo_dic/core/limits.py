@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from stereo_dic.errors import InputError
+from stereo_dic.errors import InputError, MessageConversionError
 
 #: one image (width * height): 200 Mpx, a 16k x 12k sensor with margin
 MAX_IMAGE_PIXELS = 200_000_000
@@ -41,33 +41,44 @@ def bounded_count(what: str, *dims: int, limit: int) -> int:
 def check_image_header(width: int, height: int, step: int, bytes_per_pixel: int, data_len: int,
                        *, max_pixels: int = MAX_IMAGE_PIXELS,
                        max_bytes: int = MAX_MESSAGE_BYTES) -> None:
-    """InputError unless an image header describes a buffer that is sane and present."""
+    """MessageConversionError unless an image header describes a buffer that is sane and
+    present (what ``stereo_dic.ros.image`` checks before it views the pixels)."""
     width, height, step = int(width), int(height), int(step)
-    pixels = bounded_count("image", width, height, limit=max_pixels)
-    if pixels == 0:
-        raise InputError(f"image has zero size ({width}x{height})")
-    bounded_count("image buffer", step, height, limit=max_bytes)
+    if width <= 0 or height <= 0:
+        raise MessageConversionError(f"image has zero size ({width}x{height})")
+    if width * height > max_pixels:
+        raise MessageConversionError(f"image of {width}x{height} pixels exceeds the limit of "
+                                     f"{max_pixels} pixels")
+    _bounded("image buffer", step, height, limit=max_bytes)
     if step < width * bytes_per_pixel:
-        raise InputError(f"image step {step} is smaller than width x bytes per pixel = "
-                         f"{width * bytes_per_pixel}")
+        raise MessageConversionError(
+            f"image step {step} is smaller than width*channels*bytes = "
+            f"{width * bytes_per_pixel}")
     if data_len < step * height:
-        raise InputError(f"image data has {data_len} bytes, fewer than step x height = "
-                         f"{step * height} (truncated message)")
+        raise MessageConversionError(f"image data has {data_len} bytes, fewer than "
+                                     f"step*height = {step * height}")
 
 
 def check_cloud_header(msg: Any, *, max_points: int = MAX_CLOUD_POINTS,
                        max_bytes: int = MAX_MESSAGE_BYTES) -> int:
-    """Number of points of a PointCloud2-like header, or InputError (checked before reading)."""
+    """Number of points of a PointCloud2-like header, or MessageConversionError (checked
+    before reading)."""
     h, w = int(msg.height), int(msg.width)
-    n = bounded_count("PointCloud2", h, w, limit=max_points)
+    n = _bounded("PointCloud2", h, w, limit=max_points)
     point_step, row_step = int(msg.point_step), int(msg.row_step)
-    bounded_count("PointCloud2 buffer", row_step, h, limit=max_bytes)
+    _bounded("PointCloud2 buffer", row_step, h, limit=max_bytes)
     if n and row_step < w * point_step:
-        raise InputError(f"PointCloud2 row_step {row_step} < width x point_step = "
-                         f"{w * point_step}")
+        raise MessageConversionError(f"PointCloud2 row_step {row_step} < width*point_step = "
+                                     f"{w * point_step}")
     needed = row_step * (h - 1) + w * point_step if n else 0
-    if len(msg.data) < needed:
-        raise InputError(f"PointCloud2 data has {len(msg.data)} bytes, needs {needed} "
-                         f"(truncated message)")
+    if len(memoryview(msg.data).cast("B")) < needed:
+        raise MessageConversionError(f"PointCloud2 data has {len(msg.data)} bytes, needs "
+                                     f"{needed} for {h}x{w} points")
     return n
 
+
+def _bounded(what: str, *dims: int, limit: int) -> int:
+    try:
+        return bounded_count(what, *dims, limit=limit)
+    except InputError as exc:
+        raise MessageConversionError(str(exc)) from None

@@ -21,21 +21,19 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, PointCloud2
 
 from stereo_dic.nodes import clouds
 from stereo_dic.nodes.common import RESULT_QOS
 from stereo_dic.nodes.parameters import ParamSpec
+from stereo_dic.ros import qos
 from stereo_dic.ros.image import array_to_image, image_to_gray, stamp_to_ns
 
 TRACK_FIELDS = ("u", "v", "zncc")
 POINT_FIELDS = ("dx", "dy", "dz", "zncc")
 STRAIN_FIELDS = ("e1", "e2", "von_mises", "exx", "eyy", "exy")
 ENCODING = "rgb8"
-# reliable (what rqt_image_view and RViz ask for), shallow: a viewer wants the latest picture
-OVERLAY_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                         history=HistoryPolicy.KEEP_LAST)
+OVERLAY_QOS = qos.overlay_qos()
 MAX_WAITING = 4  # 3D overlays waiting for their strain cloud
 
 

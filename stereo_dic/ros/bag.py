@@ -34,7 +34,8 @@ from stereo_dic.ros.sync import PairSynchronizer, Stamped
 
 _STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 _INFINITE = _QosTime(9223372036, 854775807)  # RMW_DURATION_INFINITE as rosbag2 records it
-#: offered QoS recorded for latched topics (camera_info, seeds): reliable, transient local, 1
+#: offered QoS recorded in a bag's metadata for latched topics (camera_info, seeds), in rosbags'
+#: own type: ros/qos.latched_qos() as rosbag2 writes it, so ``ros2 bag play`` latches them
 LATCHED_QOS = Qos(QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL,
                   _INFINITE, _INFINITE, QosLiveliness.AUTOMATIC, _INFINITE, False)
 

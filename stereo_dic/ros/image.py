@@ -15,9 +15,10 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from sensor_msgs.msg import Image
 
+from stereo_dic.core.limits import MAX_IMAGE_PIXELS, check_image_header
 from stereo_dic.errors import InputError, MessageConversionError
 
-DEFAULT_MAX_PIXELS = 200_000_000
+DEFAULT_MAX_PIXELS = MAX_IMAGE_PIXELS
 _NS = 1_000_000_000
 _HOST_BIG_ENDIAN = sys.byteorder == "big"
 
@@ -82,24 +83,12 @@ def _raw_view(msg: Image, max_pixels: int) -> tuple[np.ndarray, EncodingInfo]:
     """Validate the header against the buffer, then view the pixels without copying."""
     info = encoding_info(msg.encoding)
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
-    if h <= 0 or w <= 0:
-        raise MessageConversionError(f"image has zero size ({w}x{h})")
-    if h * w > max_pixels:
-        raise MessageConversionError(
-            f"image of {w}x{h} pixels exceeds the limit of {max_pixels} pixels")
     pixel_bytes = info.channels * info.dtype.itemsize
-    if step < w * pixel_bytes:
-        raise MessageConversionError(
-            f"image step {step} is smaller than width*channels*bytes = {w * pixel_bytes} "
-            f"for {w} px of {msg.encoding}")
     try:
         buf = memoryview(msg.data).cast("B")
     except (TypeError, ValueError):
         raise MessageConversionError("image data is not a contiguous byte buffer") from None
-    nbytes = buf.nbytes
-    if nbytes < step * h:
-        raise MessageConversionError(
-            f"image data has {nbytes} bytes, fewer than step*height = {step * h}")
+    check_image_header(w, h, step, pixel_bytes, buf.nbytes, max_pixels=max_pixels)
     dtype = info.dtype
     if dtype.itemsize > 1:
         dtype = dtype.newbyteorder(">" if msg.is_bigendian else "<")

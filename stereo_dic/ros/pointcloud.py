@@ -13,6 +13,7 @@ from collections.abc import Iterable, Mapping
 import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
 
+from stereo_dic.core.limits import check_cloud_header
 from stereo_dic.errors import MessageConversionError
 from stereo_dic.ros.image import ns_to_stamp
 
@@ -167,16 +168,9 @@ def cloud_to_structured(msg: PointCloud2) -> np.ndarray:
     """(height, width) structured view of ``msg.data`` (shares its memory)."""
     dtype = cloud_dtype(msg)
     h, w = int(msg.height), int(msg.width)
-    if msg.row_step < w * msg.point_step:
-        raise MessageConversionError(
-            f"PointCloud2 row_step {msg.row_step} < width*point_step = {w * msg.point_step}")
-    buf = memoryview(msg.data).cast("B")
-    needed = msg.row_step * (h - 1) + w * msg.point_step if h and w else 0
-    if buf.nbytes < needed:
-        raise MessageConversionError(
-            f"PointCloud2 data has {buf.nbytes} bytes, needs {needed} for {h}x{w} points")
-    if not needed:
+    if not check_cloud_header(msg):
         return np.zeros((h, w), dtype)
+    buf = memoryview(msg.data).cast("B")
     return np.ndarray((h, w), dtype=dtype, buffer=buf, strides=(msg.row_step, msg.point_step))
 
 

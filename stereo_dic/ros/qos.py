@@ -14,6 +14,8 @@
 - ``latched_qos`` (reference images, reference grid, seeds, calibrations): reliable, transient
   local, keep last 1: a node started later still gets the last message.
 - ``tiles_qos``: latched, deep enough for one message from each tracker tile.
+- ``overlay_qos`` (overlay pictures): reliable, what rqt_image_view and RViz ask for; keep
+  last 1, a viewer wants the latest picture.
 
 Importing rclpy.qos does not start DDS.
 """
@@ -55,6 +57,12 @@ def tiles_qos() -> QoSProfile:
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=MAX_TILES,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def overlay_qos() -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
 
 
 def publisher_qos(reliability: str) -> QoSProfile:

@@ -56,10 +56,6 @@ class Lighting:
             img = img + self.spot_amplitude * np.exp(-r2 / (2 * self.spot_sigma_px**2))
         return img
 
-    @property
-    def is_neutral(self) -> bool:
-        return self.gain == 1.0 and self.offset == 0.0 and self.spot_amplitude == 0.0
-
     def to_dict(self) -> dict:
         d = asdict(self)
         d["spot_center"] = list(self.spot_center)

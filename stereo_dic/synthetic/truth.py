@@ -108,11 +108,6 @@ class GroundTruth:
                    {k: v for k, v in d.items() if k not in known})
 
     # -------------------------------------------------------------- evaluators
-    @property
-    def left_frame(self) -> np.ndarray:
-        """(R, t) of the reference left camera: world -> left optical frame."""
-        return self.rig.left.R, self.rig.left.t
-
     def _surface(self) -> Surface:
         if self.surface is None:
             raise InputError("this ground truth has no specimen surface (a calibration bag?)")
@@ -141,10 +136,6 @@ class GroundTruth:
     def reference_points(self, left_px: np.ndarray) -> np.ndarray:
         """3D reference positions (N, 3) in the left optical frame of the given pixels."""
         return self._to_left(self._world_position(0, self.material_points(left_px)))
-
-    def current_points(self, k: int, left_px: np.ndarray) -> np.ndarray:
-        """3D positions at frame k (N, 3), left optical frame (of the calibration)."""
-        return self._to_left(self._world_position(k, self.material_points(left_px)))
 
     def displacement(self, k: int, left_px: np.ndarray) -> np.ndarray:
         """True 3D displacement (N, 3) from the reference at frame k, left optical frame."""

@@ -157,18 +157,6 @@ def _fits(p, xc, yc, h, rows, cols):
     return True
 
 
-@njit(cache=True)
-def _sd_vector(gx, gy, i, j, order, sd):
-    """Steepest-descent row grad(f) dW/dp at local (i, j) (compressed parameter order)."""
-    if order == 1:
-        sd[0], sd[1], sd[2] = gx, gx * i, gx * j
-        sd[3], sd[4], sd[5] = gy, gy * i, gy * j
-    else:
-        a, b, c = 0.5 * i * i, i * j, 0.5 * j * j
-        sd[0], sd[1], sd[2], sd[3], sd[4], sd[5] = gx, gx * i, gx * j, gx * a, gx * b, gx * c
-        sd[6], sd[7], sd[8], sd[9], sd[10], sd[11] = gy, gy * i, gy * j, gy * a, gy * b, gy * c
-
-
 @njit(cache=True, nogil=True)
 def subset_moments(idx, ref, gxr, gyr, rox, roy, cx, cy, h, mono, nb, hmom, smom, fmom, fsum):
     """Per point: sums over the subset of g_a g_b m_k (a, b in x, y; m_k the monomials
