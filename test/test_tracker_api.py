@@ -256,3 +256,30 @@ def test_velocity_prediction_follows_steady_motion_in_one_pass(monkeypatch):
     assert last_passes == {False: 2, True: 1}, last_passes
     assert iterations[True] <= iterations[False], iterations
     assert errors[True] < 0.02 and errors[False] < 0.02, errors
+
+
+@pytest.mark.parametrize("update", ["never", "every_n"])
+def test_a_restored_tracker_goes_on_exactly_where_the_saved_one_was(update):
+    """state() then restore() into a new tracker: the next frames give identical results,
+    whether or not the reference has moved since, with the pre-smoothing chosen as before."""
+    settings = TrackerSettings(step=12, reference_update=update, reference_update_every=2)
+    frames = [_img(0.3 * k, -0.2 * k, noise=3.0, seed=k) for k in range(7)]
+    saved = Tracker(settings)
+    saved.set_reference(frames[0])
+    assert saved.smoothing_sigma == 0.7  # noisy: auto smoothing on
+    for img in frames[1:4]:
+        saved.track(img)
+    state = saved.state()
+    assert (state.updated is not None) == (update == "every_n")
+    restored = Tracker(settings)
+    restored.restore(state)
+    assert restored.smoothing_sigma == saved.smoothing_sigma
+    for img in frames[4:]:
+        a, b = saved.track(img), restored.track(img)
+        np.testing.assert_array_equal(a.valid, b.valid)
+        np.testing.assert_array_equal(a.u[a.valid], b.u[b.valid])
+        np.testing.assert_array_equal(a.sigma[a.valid], b.sigma[b.valid])
+        assert a.reference_count == b.reference_count
+    assert np.nanmedian(b.u) == pytest.approx(1.8, abs=0.02)
+    with pytest.raises(TrackingError):
+        Tracker(settings).state()

@@ -357,19 +357,25 @@ def save_tracker_reference(node, session):
         return None
     tr = session.tracker
     return st.save_reference_state(
-        folder, left_image=tr._original_image, points=tr.points, grid_shape=session.tile_shape,
+        folder, left_image=tr.state().reference_image, points=tr.points,
+        grid_shape=session.tile_shape,
         valid=tr.inside, reference_stamp_ns=session.reference_ns, ids=session.ids,
         params=reference_params(node))
 
 
 def save_tracker_progress(node, session) -> None:
-    """Tracker: record the frame just published and the tracker's warm start."""
+    """Tracker: record the frame just published and the tracker's warm start. The state folder
+    keeps the original reference only, so after a reference update (``reference_update``) the
+    warm start, relative to the updated reference, is not kept: a resumed node starts from
+    seeds against the original reference (correct, one slower frame)."""
     from stereo_dic.core import state as st
     folder = state_dir_of(node)
     if folder is None or session.saved is None:
         return
+    now = session.tracker.state()
     st.save_progress(folder, session.saved, stamp_ns=session.last_ns,
-                     frames_done=session.frames, warm_start=session.tracker._prev)
+                     frames_done=session.frames,
+                     warm_start=now.warm_start if now.updated is None else None)
 
 
 def load_stereo_reference(node, rig):

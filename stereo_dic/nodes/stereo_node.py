@@ -337,7 +337,9 @@ class StereoNode(DicNode):
         self.overlay = overlays.PointsOverlay(self, "left/dic/overlay3d")
         self.create_service(Trigger, "~/reset_reference", self.on_reset_reference)
         self._tick_timer = self.create_timer(TICK_S, self.guard(self._tick, "timer"))
-        self._start_from_state()
+        saved = resume.load_stereo_reference(self, self.rig)  # state_dir + resume
+        if saved is not None:
+            self.resume(saved)
         self._show_state()
 
     def _new_schedule(self) -> PairScheduler:
@@ -739,12 +741,10 @@ class StereoNode(DicNode):
         return {"notice": notice}
 
     # ------------------------------------------------------------------ restart
-    def _start_from_state(self) -> None:
-        """state_dir + resume: take up the saved reference pair and announce it again, so
-        trackers that restarted without a state of their own join it."""
-        saved = resume.load_stereo_reference(self, self.rig)
-        if saved is None:
-            return
+    def resume(self, saved) -> None:
+        """Take up a saved reference pair (``core.state.ReferenceState`` with seeds and
+        calibration) and announce it again, so trackers that restarted without a state of
+        their own join it. A self-recalibration made before is not kept: it is detected again."""
         self.rig = saved.rig
         pair = Pair(saved.reference_stamp_ns, saved.reference_stamp_ns)
         n = len(saved.points)

@@ -219,7 +219,9 @@ class TrackerNode(DicNode):
         self.overlay = overlays.TrackOverlay(self, overlays.track_topic(cam, *self.tile))
         self.create_service(Trigger, "~/reset_reference", self.on_reset_reference)
         self._watch = self.create_timer(1.0, self.guard(self._check_waiting, "timer"))
-        self._start_from_state()
+        resumed = resume.load_tracker_reference(self)  # state_dir + resume
+        if resumed is not None:
+            self.resume(*resumed)
 
     @property
     def tracker(self):
@@ -476,18 +478,20 @@ class TrackerNode(DicNode):
         return self.params["frame_id"] or msg.header.frame_id or topics.frame(self.camera)
 
     # ------------------------------------------------------------------ restart
-    def _start_from_state(self) -> None:
-        """state_dir + resume: take up the saved reference (and warm start) at once."""
-        resumed = resume.load_tracker_reference(self)
-        if resumed is None:
-            return
-        saved, progress = resumed
-        tracker = _tracker_module().Tracker(self.settings())
-        tracker.set_reference(saved.left_image, saved.points, grid_shape=saved.grid_shape,
-                              valid=saved.valid, initial_guess=np.zeros((len(saved.points), 2)))
+    def resume(self, saved, progress=None) -> None:
+        """Take up a saved reference (``core.state.ReferenceState``) and, with its
+        ``Progress``, the warm start of the last frame done, at once."""
+        core = _tracker_module()
+        tracker = core.Tracker(self.settings())
         if progress is not None and progress.warm_start is not None:
-            tracker._prev = progress.warm_start.copy()  # exactly the guess the old node had
-            tracker.frame_count = max(1, progress.frames_done)
+            # exactly the guess the old node had
+            tracker.restore(core.TrackerState(
+                saved.left_image, saved.points, saved.grid_shape, saved.valid, roi=None,
+                frame_count=max(1, progress.frames_done), warm_start=progress.warm_start))
+        else:
+            tracker.set_reference(saved.left_image, saved.points, grid_shape=saved.grid_shape,
+                                  valid=saved.valid,
+                                  initial_guess=np.zeros((len(saved.points), 2)))
         ids = (np.arange(len(saved.points)) if saved.ids is None
                else saved.ids.astype(np.int64))
         session = Session(tracker, ids, saved.grid_shape, saved.reference_stamp_ns,

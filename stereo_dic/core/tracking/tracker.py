@@ -221,6 +221,38 @@ class TrackResult:
         return float(self.valid.mean()) if self.valid.size else 0.0
 
 
+@dataclass(frozen=True)
+class UpdatedReference:
+    """What a reference update changed: the current reference image (already pre-smoothed),
+    the accumulated warp and variance from the original reference, the points still followed."""
+
+    image: np.ndarray
+    base: np.ndarray
+    base_variance: np.ndarray
+    alive: np.ndarray
+    count: int
+    frames_since: int  # frames tracked since this update (for 'every_n')
+
+
+@dataclass(frozen=True)
+class TrackerState:
+    """Everything a Tracker needs to go on exactly where it was (``Tracker.state``).
+
+    ``reference_image`` is the raw original reference (the pre-smoothing is chosen again from
+    it, as at ``set_reference``); ``warm_start`` the next frame's starting warps at the subset
+    centres (None: seeds are searched); ``updated`` what reference updates changed, if any.
+    """
+
+    reference_image: np.ndarray
+    points: np.ndarray | None  # None: the settings' grid over the image (or ``roi``)
+    grid_shape: tuple[int, int] | None
+    valid: np.ndarray | None
+    roi: object
+    frame_count: int
+    warm_start: np.ndarray | None
+    updated: UpdatedReference | None = None
+
+
 class Tracker:
     """Subset tracker for one camera (see the module docstring)."""
 
@@ -280,7 +312,7 @@ class Tracker:
                             else _csr_to_dense(self.neighbours))
         self._levels = self._dense_levels(pts)
         self.noise_std = self._raw_noise if img is raw else estimate_noise(img)
-        self._original_image = img
+        self._raw_reference = raw
         # Accumulated state: warp original -> current reference at the original points, the
         # reference points in the current reference, alive = still followed.
         self._base = np.zeros((n, 12))
@@ -296,6 +328,48 @@ class Tracker:
         self._reset_prediction()
         if initial_guess is not None:
             self._prev = self._subsets.centre_warps(_guess_to_warps(initial_guess, n))
+
+    def state(self) -> TrackerState:
+        """A snapshot to save or hand over (``restore`` takes it up); arrays are copies."""
+        if self._subsets is None:
+            raise TrackingError("the tracker has no reference yet: nothing to save")
+        a = self._args
+        updated = None
+        if self.reference_count > 1:
+            updated = UpdatedReference(self.reference_image.copy(), self._base.copy(),
+                                       self._base_var.copy(), self._alive.copy(),
+                                       self.reference_count, self._frames_since_update)
+        return TrackerState(self._raw_reference.copy(),
+                            None if a["points"] is None else a["points"].copy(),
+                            a["grid_shape"], None if a["valid"] is None else a["valid"].copy(),
+                            a["roi"], self.frame_count,
+                            None if self._prev is None else self._prev.copy(), updated)
+
+    def restore(self, state: TrackerState) -> None:
+        """Go on from ``state`` (of a tracker with the same settings): the next ``track`` gives
+        what the saved tracker's next ``track`` would have given. The velocity prediction
+        starts afresh (it is a guess, relearnt from the next frames)."""
+        self.set_reference(state.reference_image, state.points, grid_shape=state.grid_shape,
+                           valid=state.valid, roi=state.roi)
+        u = state.updated
+        if u is not None:
+            if u.base.shape != self._base.shape:
+                raise InputError(f"the saved reference update holds {len(u.base)} points for "
+                                 f"{len(self._base)}")
+            self._alive = u.alive.copy()
+            self._base, self._base_var = u.base.copy(), u.base_variance.copy()
+            ref_points = self.points + np.where(self._alive[:, None], self._base[:, [0, 6]],
+                                                np.nan)
+            self._build_reference(u.image, ref_points)
+            self._subsets.release_image_layout()
+            self.reference_count = u.count
+        self.frame_count = state.frame_count
+        self._frames_since_update = u.frames_since if u is not None else state.frame_count
+        if state.warm_start is not None:
+            if state.warm_start.shape != (len(self._alive), 12):
+                raise InputError(f"the saved warm start has shape {state.warm_start.shape}, "
+                                 f"expected {(len(self._alive), 12)}")
+            self._prev = state.warm_start.copy()
 
     def _dense_levels(self, pts: np.ndarray) -> np.ndarray | None:
         """``seeding.lattice_levels`` for an affine grid of at least 5 x 5 points whose
