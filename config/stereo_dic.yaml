@@ -171,7 +171,7 @@
   ros__parameters:
     # frame of dic/points (one of: specimen, left_camera_optical_frame)
     output_frame: specimen
-    # how the 3D points are computed: general = triangulation with the full calibration; planar = the flat-specimen closed form of seed 000 (Appendix C) on the specimen plane of the reference pair, with the rig's deviation from its assumptions and the error it causes reported once on /diagnostics (WARN above 0.1 %) (one of: general, planar) [read-only: a change needs a new reference, set it at start]
+    # how the 3D points are computed: general = triangulation with the full calibration; planar = the flat-specimen closed form of [Nguyen thesis] (Appendix C) on the specimen plane of the reference pair, with the rig's deviation from its assumptions and the error it causes reported once on /diagnostics (WARN above 0.1 %) (one of: general, planar) [read-only: a change needs a new reference, set it at start]
     reconstruction: general
     # folder with left.yaml and right.yaml; empty: use the camera_info topics [read-only: a change needs a new reference, set it at start]
     calibration_dir: ''

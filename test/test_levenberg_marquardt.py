@@ -1,4 +1,5 @@
-"""The generic Levenberg-Marquardt solver (seed 000, Appendix A) on problems with known answers."""
+"""The generic Levenberg-Marquardt solver ([Nguyen thesis], Appendix A) on problems with
+known answers."""
 from __future__ import annotations
 
 import numpy as np

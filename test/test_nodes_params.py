@@ -1,4 +1,4 @@
-"""Node parameters: descriptors, validation, params files, run-time changes (issue 8 (c))."""
+"""Node parameters: descriptors, validation, params files, run-time changes."""
 from __future__ import annotations
 
 import numpy as np

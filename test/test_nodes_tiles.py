@@ -1,4 +1,4 @@
-"""Tiled trackers (tile_index / tile_count) give the single tracker's result (issue 8 (d))."""
+"""Tiled trackers (tile_index / tile_count) give the single tracker's result."""
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""`stereo-dic process`: the node graph over a bag matches the truth (issue 8 (a))."""
+"""`stereo-dic process`: the node graph over a bag matches the truth."""
 from __future__ import annotations
 
 import json

@@ -33,7 +33,7 @@ def test_readme_example_measures_the_bulge(tmp_path, monkeypatch):
     true_d = truth.displacement(len(frames) - 1, left_px)       # left optical frame
     # lengths of the displacement vectors do not depend on the frame they are expressed in
     err = np.linalg.norm(pts.dxyz[pts.valid], axis=1) - np.linalg.norm(true_d, axis=1)
-    assert np.sqrt(np.mean(err**2)) < 5e-6            # issue 6: 1/100,000 of 0.5 m, RMS
+    assert np.sqrt(np.mean(err**2)) < 5e-6            # 1/100,000 of 0.5 m, RMS
     assert np.abs(err).max() < 15e-6
     assert np.nanmax(np.abs(pts.dxyz[:, 2])) > 0.5 * np.abs(true_d).max()
     assert np.isfinite(strain.e1[strain.valid]).all() and strain.valid.any()

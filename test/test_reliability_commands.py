@@ -1,5 +1,5 @@
 """Commands on bad input: one clear line, a non-zero exit, nothing half-written that looks
-complete - run as a user runs them, in a child process (issue 10)."""
+complete - run as a user runs them, in a child process."""
 from __future__ import annotations
 
 import json

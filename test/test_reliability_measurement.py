@@ -1,6 +1,6 @@
 """Measurement faults: decorrelation (occlusion, a crack, a specular spot, points leaving the
 image) gives invalid points and a warning, never wrong numbers; a sudden large motion
-re-seeds; a low valid fraction is reported (issue 10)."""
+re-seeds; a low valid fraction is reported."""
 from __future__ import annotations
 
 import numpy as np

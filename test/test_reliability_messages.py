@@ -1,5 +1,5 @@
 """Bad messages to the real node objects (in-process, as the offline driver runs them): each is
-rejected with a log line and a diagnostic, counted, and the node carries on (issue 10)."""
+rejected with a log line and a diagnostic, counted, and the node carries on."""
 from __future__ import annotations
 
 import array

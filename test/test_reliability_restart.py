@@ -1,5 +1,5 @@
 """Restart: `stereo-dic process` killed mid-run (SIGKILL, so nothing is cleaned up), then
-`--resume`: the final results equal an uninterrupted run's (issue 10).
+`--resume`: the final results equal an uninterrupted run's.
 
 The tracker runs inside the process command's in-process driver, so killing that process is
 killing the tracker mid-run.

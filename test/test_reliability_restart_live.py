@@ -1,4 +1,4 @@
-"""Restart of a live node process (issue 10): the nodes run as separate processes over DDS, the
+"""Restart of a live node process: the nodes run as separate processes over DDS, the
 left tracker process is killed (SIGKILL) after the first half of the test and started again
 with ``resume: true``; the second half continues the same test, and every pair's points equal
 `stereo-dic process` on the whole bag (no new reference was taken)."""

@@ -1,4 +1,4 @@
-"""Live nodes resumed from their state directory (issue 10), in-process: the graph is stopped
+"""Live nodes resumed from their state directory, in-process: the graph is stopped
 after a few pairs, a fresh graph (new node objects, new rclpy context) is started with
 ``resume: true`` and the same ``state_dir``, takes up the saved reference states, and the rest
 of the pairs give exactly the uninterrupted results."""

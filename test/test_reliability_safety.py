@@ -1,5 +1,5 @@
 """Input safety: sizes from messages bounded before allocating, output paths that never
-leave the output folder, images checked against the calibration (issue 10)."""
+leave the output folder, images checked against the calibration."""
 from __future__ import annotations
 
 import array

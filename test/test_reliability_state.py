@@ -1,5 +1,5 @@
 """Persistence of the reference state: exact round trip, atomic replace, corruption refused,
-mismatched tests refused, and a tracker resumed from it gives the same numbers (issue 10)."""
+mismatched tests refused, and a tracker resumed from it gives the same numbers."""
 from __future__ import annotations
 
 import json

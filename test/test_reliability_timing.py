@@ -1,5 +1,5 @@
 """Timing faults: unsynchronised pairs, repeated and out-of-order stamps, a camera that stops,
-bursts (issue 10). Sync logic directly, then the real nodes in-process."""
+bursts. Sync logic directly, then the real nodes in-process."""
 from __future__ import annotations
 
 import copy

@@ -1,4 +1,4 @@
-"""Soak: many pairs through the graph with bounded memory (issue 10). The 2,000-pair runs
+"""Soak: many pairs through the graph with bounded memory. The 2,000-pair runs
 are slow (`pytest -m slow test/test_soak.py`, or `python benchmarks/soak.py`); a short run
 of the same code stays in the default suite."""
 from __future__ import annotations

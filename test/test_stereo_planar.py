@@ -1,4 +1,4 @@
-"""The flat-specimen method of seed 000 (Appendix C) against the general triangulation."""
+"""The flat-specimen method of [Nguyen thesis] (Appendix C) against the general triangulation."""
 import math
 
 import numpy as np

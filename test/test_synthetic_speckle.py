@@ -1,4 +1,4 @@
-"""The speckle generator (seed 000, Appendix B) against independent integrals and shifts."""
+"""The speckle generator ([Nguyen thesis], Appendix B) against independent integrals and shifts."""
 from __future__ import annotations
 
 import math

@@ -1,4 +1,4 @@
-"""Accuracy of the subset tracker on synthetic speckle with known motion (issue 4 targets)."""
+"""Accuracy of the subset tracker on synthetic speckle with known motion."""
 from __future__ import annotations
 
 import numpy as np

@@ -382,7 +382,7 @@ def strain_2d(points, u, v, valid, grid_shape: Sequence[int], *,
 def strain_2d_central_differences(points, u, v, valid, grid_shape: Sequence[int], *,
                                   measure: str = "green_lagrange",
                                   scale: float = 1.0) -> StrainResult:
-    """2D strain by central differences of neighbouring grid points (seed 002, Eq. 14).
+    """2D strain by central differences of neighbouring grid points ([Rig-fault thesis], Eq. 14).
 
     The displacement gradient is (s[i, j+1] - s[i, j-1]) / (x[i, j+1] - x[i, j-1]) along columns
     and likewise along rows; Eq. 14 is its linearisation (exx = du/dx, eyy = dv/dy); here the

@@ -158,7 +158,8 @@ def parameter_specs() -> list[ParamSpec]:
         ParamSpec("output_frame", "specimen", "frame of dic/points", choices=OUTPUT_FRAMES),
         ParamSpec("reconstruction", "general", "how the 3D points are computed: general = "
                   "triangulation with the full calibration; planar = the flat-specimen closed "
-                  "form of seed 000 (Appendix C) on the specimen plane of the reference pair, "
+                  "form of [Nguyen thesis] (Appendix C) on the specimen plane of the reference "
+                  "pair, "
                   "with the rig's deviation from its assumptions and the error it causes "
                   "reported once on /diagnostics (WARN above 0.1 %)", choices=RECONSTRUCTIONS,
                   read_only=True),

@@ -1,4 +1,5 @@
-"""Rig faults after seed 002: a camera moved after calibration, defocus, lighting changes.
+"""Rig faults after the [Rig-fault thesis]: a camera moved after calibration, defocus,
+lighting changes.
 
 Each fault is applied where it physically acts: a moved camera renders with a new pose while
 the bag keeps the original calibration; defocus is a Gaussian PSF on the irradiance image;

@@ -1,4 +1,4 @@
-"""Gaussian speckle patterns and their exact rendering (seed 000, Appendix B, Eq. B.1-B.4).
+"""Gaussian speckle patterns and their exact rendering ([Nguyen thesis], Appendix B, Eq. B.1-B.4).
 
 A pattern is a sum of Gaussian speckles ``T(X) = sum_k A_k exp(-|X - X_k|^2 / a_k^2)`` seeded in
 material (reference) coordinates. The units are the caller's: pixels for 2D images, metres for

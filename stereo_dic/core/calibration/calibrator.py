@@ -8,7 +8,7 @@ The pipeline (review 001 section 2.2.4, thesis 002 sections 2.5 and 2.7.1):
 2. ``calibrate`` drops blurred views, calibrates each camera (``cv2.calibrateCamera``), makes
    the labelling of symmetric targets agree between left and right, gets the stereo transform
    (``cv2.stereoCalibrate`` with the intrinsics fixed), then runs a joint bundle adjustment
-   (our Levenberg-Marquardt, seed 000 Appendix A) over both cameras' intrinsics and
+   (our Levenberg-Marquardt, [Nguyen thesis] Appendix A) over both cameras' intrinsics and
    distortion, the stereo transform and every view's target pose, minimising the reprojection
    error in both images. Views whose joint error is an outlier are dropped, worst first, with
    the reason, and the adjustment is run again.

@@ -1,4 +1,4 @@
-"""Levenberg-Marquardt least squares (seed 000, Appendix A), with a block-sparse option.
+"""Levenberg-Marquardt least squares ([Nguyen thesis], Appendix A), with a block-sparse option.
 
 The iteration follows the appendix: the normal equations ``N d = -J^T r`` are augmented to
 ``N'_ij = (1 + delta_ij lambda) N_ij``; lambda starts at 1e-3, is divided by 10 after a step

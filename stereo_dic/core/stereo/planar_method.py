@@ -1,4 +1,4 @@
-"""The simplified 3D reconstruction for originally flat specimens (seed 000, Appendix C).
+"""The simplified 3D reconstruction for originally flat specimens ([Nguyen thesis], Appendix C).
 
 The ``reconstruction: planar`` mode. Both cameras lie in the object frame's XZ plane, camera 1
 at (-c1, 0, l1) and camera 2 at (c2, 0, l2), their optical axes meet at the object-frame origin
@@ -53,7 +53,7 @@ class PlanarGeometry:
     def __post_init__(self) -> None:
         for name in ("m1", "m2", "c1", "c2", "l1", "l2"):
             if not getattr(self, name) > 0:
-                raise InputError(f"planar geometry: {name} must be positive (seed 000, C.3)")
+                raise InputError(f"planar geometry: {name} must be positive ([Nguyen thesis], C.3)")
         if self.alpha1 is None:
             object.__setattr__(self, "alpha1", math.atan2(self.c1, self.l1))
         if self.alpha2 is None:

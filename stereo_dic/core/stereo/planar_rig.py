@@ -1,6 +1,7 @@
-"""Parameters of the simplified flat-specimen method (seed 000, Appendix C) from a calibration.
+"""Parameters of the simplified flat-specimen method ([Nguyen thesis], Appendix C) from a
+calibration.
 
-The method (reconstruction in ``planar_reconstruction.py``) assumes both cameras lie in the
+The method (reconstruction in ``planar_method.py``) assumes both cameras lie in the
 XZ plane of an object frame on the specimen (Z its normal towards the cameras), camera 1 at
 (-c1, 0, l1) and camera 2 at (c2, 0, l2), both optical axes passing through the origin at
 angles alpha_i from the normal, no camera roll (image x in the XZ plane) and no distortion;
@@ -33,7 +34,7 @@ class PlanarRigParameters(PlanarGeometry):
 
     The ``PlanarGeometry`` of a calibrated rig plus where it puts the object frame and how
     well the rig meets the method's assumptions. ``principal_point1/2`` are the pixel origins
-    of the seed's image coordinates (use ``planar_reconstruction.image_coordinates``);
+    of the seed's image coordinates (use ``planar_method.image_coordinates``);
     ``object_rotation`` and ``object_origin`` map the left optical frame into the object
     frame: X_obj = object_rotation (X_left - object_origin).
     """
@@ -267,7 +268,7 @@ def check_planar_rig(rig: StereoRig, plane_R, plane_t, points, *,
     triangulated reference pair). Each is moved by 1 % of the points' extent along each
     specimen axis, projected through the full calibration (distortion included) and
     reconstructed with ``PlanarMethod``; the error is relative to the displacement, which it
-    is proportional to for small displacements (seed 000's method maps pixels to the object
+    is proportional to for small displacements (the [Nguyen thesis] method maps pixels to the object
     frame with a fixed, slightly wrong geometry). Raises ``CalibrationError`` when the rig
     does not fit the method at all (see ``planar_parameters``).
     """

@@ -20,7 +20,7 @@ from stereo_dic.core.stereo.camera import StereoRig
 from stereo_dic.errors import InputError
 
 OUTPUT_FRAMES = ("specimen", "left_camera_optical_frame")
-#: how 3D points are computed: full triangulation, or seed 000's flat-specimen closed form
+#: how 3D points are computed: full triangulation, or the [Nguyen thesis] flat-specimen closed form
 RECONSTRUCTIONS = ("general", "planar")
 _GN_STEPS = 5
 

@@ -6,7 +6,7 @@ SSD  C = sum(((f - f_m) / df - (g(W(x; p)) - g_m) / dg)^2)  is minimised over th
 2013) keeps the steepest-descent images and the Hessian on the reference, so they are computed
 once per reference subset:
     dp = -H^-1 sum(sd^T ((f - f_m) - df / dg (g - g_m))),   W(p) <- W(p) o W(dp)^-1.
-The Levenberg-Marquardt variant (seed 000, appendix A) damps the same normal equations,
+The Levenberg-Marquardt variant ([Nguyen thesis], Appendix A) damps the same normal equations,
 N'_ii = (1 + lambda) N_ii, and accepts a step only when C falls.
 
 Warp parameters, 12 per point, relative to the subset centre (dx, dy in pixels):
