@@ -50,9 +50,9 @@ def test_each_tile_publishes_its_band_with_point_ids(runs):
         tiles = tiled[stamp]
         assert len(tiles) == 2
         assert sum(m.height for m in tiles) == whole.height
-        parts = [dict(clouds.read(m, clouds.TRACK_FIELDS)[0], grid=(m.height, m.width))
-                 for m in tiles]
+        parts = [(clouds.read(m, clouds.TRACK_FIELDS)[0], (m.height, m.width)) for m in tiles]
         merged = _merge(parts)
+        assert merged.grid_shape == (whole.height, whole.width)
         ref, _ = clouds.read(whole, clouds.TRACK_FIELDS)
         np.testing.assert_array_equal(merged["id"], ref["id"])
         np.testing.assert_array_equal(merged["x"], ref["x"])

@@ -186,6 +186,30 @@ def parameter_specs() -> list[ParamSpec]:
     ]
 
 
+@dataclass(frozen=True)
+class CameraGrid:
+    """One camera's points of a stamp, all tiles merged in point-id order: the cloud's fields
+    (``x, y, valid, id`` and, for a track, ``u, v, zncc``) and the grid shape."""
+
+    fields: dict[str, np.ndarray]
+    grid_shape: tuple[int, int]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.fields[name]
+
+    @property
+    def px(self) -> np.ndarray:
+        """(N, 2) the reference positions."""
+        return np.c_[self.fields["x"], self.fields["y"]]
+
+
+@dataclass(frozen=True)
+class Triangulated:
+    """What the worker reports of a triangulated pair to the executor thread."""
+
+    notice: str | None = None
+
+
 @dataclass
 class Reference:
     """The reference pair as the executor thread knows it (arrays never change once set)."""
@@ -194,13 +218,13 @@ class Reference:
     left_msg: Image
     right_msg: Image
     chosen_at: float = field(default_factory=time.monotonic)
-    grid: dict | None = None  # the merged left grid: x, y, valid, id, grid_shape
+    grid: CameraGrid | None = None  # the left tracker(s)' grid
     right_px: np.ndarray | None = None  # the seeds, once matched
     valid: np.ndarray | None = None
 
     @property
     def left_px(self) -> np.ndarray:
-        return np.c_[self.grid["x"], self.grid["y"]]
+        return self.grid.px
 
 
 @dataclass(frozen=True)
@@ -236,8 +260,8 @@ class PairInput:
     reference: Pair
     pair: Pair
     header: Header
-    left: dict
-    right: dict
+    left: CameraGrid
+    right: CameraGrid
     left_image: Image | None
     right_image: Image | None
     first_seen: float
@@ -248,12 +272,12 @@ class _TileMerger:
 
     def __init__(self, tile_count: int) -> None:
         self.tile_count = tile_count
-        self.pending: dict[int, dict[int, dict]] = {}
+        self.pending: dict[int, dict[int, tuple[dict, tuple[int, int]]]] = {}
         self.dropped = 0
 
-    def add(self, stamp_ns: int, arrays: dict, grid: tuple[int, int]) -> dict | None:
+    def add(self, stamp_ns: int, arrays: dict, grid: tuple[int, int]) -> CameraGrid | None:
         tiles = self.pending.setdefault(stamp_ns, {})
-        tiles[int(arrays["id"].min()) if arrays["id"].size else 0] = dict(arrays, grid=grid)
+        tiles[int(arrays["id"].min()) if arrays["id"].size else 0] = (arrays, tuple(grid))
         if len(tiles) < self.tile_count:
             while len(self.pending) > MAX_PENDING_STAMPS:
                 del self.pending[min(self.pending)]
@@ -266,25 +290,24 @@ class _TileMerger:
         self.pending.clear()
 
 
-def _merge(tiles: list[dict]) -> dict:
-    """Tiles (bands of rows with ``id``) -> one full grid, ordered by id."""
+def _merge(tiles: list[tuple[dict, tuple[int, int]]]) -> CameraGrid:
+    """Tiles (bands of rows with ``id``, each with its grid shape) -> one full grid, ordered
+    by id."""
     if len(tiles) == 1:
-        t = tiles[0]
-        return {k: v for k, v in t.items() if k != "grid"} | {"grid_shape": t["grid"]}
-    cols = tiles[0]["grid"][1]
-    ids = np.concatenate([t["id"] for t in tiles])
+        return CameraGrid(*tiles[0])
+    cols = tiles[0][1][1]
+    arrays = [t for t, _ in tiles]
+    ids = np.concatenate([t["id"] for t in arrays])
     n = int(ids.max()) + 1
     if n % cols or len(np.unique(ids)) != n or len(ids) != n:
         raise InputError(f"tiles do not form a full grid ({len(ids)} ids up to {n - 1}, "
                          f"{cols} columns); check every tracker's tile_count")
-    out: dict = {"grid_shape": (n // cols, cols)}
-    for key in tiles[0]:
-        if key in ("grid",):
-            continue
-        merged = np.empty(n, dtype=tiles[0][key].dtype)
-        merged[ids] = np.concatenate([t[key] for t in tiles])
+    out: dict[str, np.ndarray] = {}
+    for key in arrays[0]:
+        merged = np.empty(n, dtype=arrays[0][key].dtype)
+        merged[ids] = np.concatenate([t[key] for t in arrays])
         out[key] = merged
-    return out
+    return CameraGrid(out, (n // cols, cols))
 
 
 class StereoNode(DicNode):
@@ -305,7 +328,7 @@ class StereoNode(DicNode):
         self.schedule = self._new_schedule()
         self._grid_tiles = _TileMerger(tile_count)
         self._tracks = {side: _TileMerger(tile_count) for side in SIDES}
-        self._received: dict[tuple[str, int], tuple[Header, dict]] = {}
+        self._received: dict[tuple[str, int], tuple[Header, CameraGrid]] = {}
         self._first_seen: dict[int, float] = {}
         self._last_stamp: dict[str, int] = {}
         self._last_progress = time.monotonic()
@@ -483,7 +506,7 @@ class StereoNode(DicNode):
         self.get_logger().info(f"reference pair {pair.left_ns} chosen; waiting for the left "
                                "tracker(s)' grid")
 
-    def _start_matching(self, ref: Reference, grid: dict) -> None:
+    def _start_matching(self, ref: Reference, grid: CameraGrid) -> None:
         if ref.grid is not None:  # another grid of the same pair: a left tracker restarted
             self.schedule.begin(ref.pair, time.monotonic(), ready=())  # with other settings
         ref.grid, ref.right_px, ref.valid = grid, None, None
@@ -508,7 +531,7 @@ class StereoNode(DicNode):
         self.phase = "tracking"
         self._last_progress = time.monotonic()
         self.emit(topics.REL_SEEDS, clouds.make(
-            ref.right_msg.header.stamp, _frame(ref.right_msg, "right"), ref.grid["grid_shape"],
+            ref.right_msg.header.stamp, _frame(ref.right_msg, "right"), ref.grid.grid_shape,
             {"x": ref.right_px[:, 0], "y": ref.right_px[:, 1]}, ref.valid, ref.grid["id"]))
         self._announce_reference(ref.left_msg.header.stamp)
         self.schedule.set_ready("right", time.monotonic())
@@ -538,7 +561,7 @@ class StereoNode(DicNode):
                             "method's assumptions well enough for 0.1 % (reconstruction: "
                             "general has no such error)")
 
-    def _belongs_to_reference(self, side: str, track: dict) -> bool:
+    def _belongs_to_reference(self, side: str, track: CameraGrid) -> bool:
         """Whether a track's reference positions are the current reference's (the left grid,
         or the right seeds): a tracker still on an older reference reports other x, y."""
         ref = self.reference
@@ -571,9 +594,9 @@ class StereoNode(DicNode):
             del self._first_seen[s]
         self.worker.submit(TRIANGULATE, lambda: self._work_pair(job), self._triangulated)
 
-    def _triangulated(self, report: dict | None) -> None:
-        if report is not None and report["notice"]:
-            self.notice(report["notice"])
+    def _triangulated(self, done: Triangulated | None) -> None:
+        if done is not None and done.notice:
+            self.notice(done.notice)
         self._advance()
 
     def _tick(self) -> None:
@@ -663,32 +686,32 @@ class StereoNode(DicNode):
         self.health.dropped_frames = sum(self.health.dropped_by_cause.values())
 
     # ------------------------------------------------------------------ work (worker thread)
-    def _work_match(self, ref: Reference, grid: dict, rig, params: dict) -> Seeds:
+    def _work_match(self, ref: Reference, grid: CameraGrid, rig, params: dict) -> Seeds:
         t0 = now_s()
         left, right = image_to_gray(ref.left_msg), image_to_gray(ref.right_msg)
-        left_px = np.c_[grid["x"], grid["y"]]
+        left_px = grid.px
         match = _match(left, right, left_px, rig, params)
         right_px = np.asarray(match.right_points, dtype=np.float64).reshape(-1, 2)
         valid = grid["valid"] & np.asarray(match.valid, dtype=bool).ravel() \
             & np.all(np.isfinite(right_px), 1)
-        self._session = _new_session(ref.pair, grid["grid_shape"], left_px, right_px, valid,
+        self._session = _new_session(ref.pair, grid.grid_shape, left_px, right_px, valid,
                                      rig, params)
         self.get_logger().info(
             f"reference pair {ref.pair.left_ns}: {int(valid.sum())}/{valid.size} points "
             f"matched in {1e3 * (now_s() - t0):.0f} ms")
         resume.save_stereo_reference(
             self, left_image=np.array(left), right_image=np.array(right), left_px=left_px,
-            right_px=right_px, valid=valid, grid_shape=grid["grid_shape"],
+            right_px=right_px, valid=valid, grid_shape=grid.grid_shape,
             stamp_ns=ref.pair.left_ns, ids=grid["id"], rig=rig)
         return Seeds(right_px, valid)
 
-    def _work_pair(self, job: PairInput) -> dict | None:
+    def _work_pair(self, job: PairInput) -> Triangulated | None:
         session = self._session
         if session is None or session.pair != job.reference:
             return None  # a pair of a reference given up meanwhile
         lt, rt = job.left, job.right
-        if lt["grid_shape"] != session.grid_shape or rt["grid_shape"] != session.grid_shape:
-            raise InputError(f"track grids {lt['grid_shape']} / {rt['grid_shape']} differ from "
+        if lt.grid_shape != session.grid_shape or rt.grid_shape != session.grid_shape:
+            raise InputError(f"track grids {lt.grid_shape} / {rt.grid_shape} differ from "
                              f"the reference grid {session.grid_shape}")
         if self.take_param_change():
             _configure(session, self.params)
@@ -739,7 +762,7 @@ class StereoNode(DicNode):
         self.publish_health(stamp=header.stamp, extra=extra)
         self.overlay.after_pair(header, job.left_image, left_px, session.left_px, session.valid,
                                 result)
-        return {"notice": notice}
+        return Triangulated(notice)
 
     # ------------------------------------------------------------------ restart
     def resume(self, saved) -> None:
@@ -754,10 +777,11 @@ class StereoNode(DicNode):
                                   frame_id=topics.LEFT_FRAME)
         right_msg = array_to_image(saved.right_image, stamp_ns=pair.right_ns,
                                    frame_id=topics.RIGHT_FRAME)
-        ref = Reference(pair, left_msg, right_msg, grid={
-            "x": saved.points[:, 0], "y": saved.points[:, 1], "valid": saved.valid.copy(),
-            "id": np.asarray(ids, dtype=np.int64), "grid_shape": saved.grid_shape},
-            right_px=saved.right_points.copy(), valid=saved.right_valid.copy())
+        grid = CameraGrid({"x": saved.points[:, 0], "y": saved.points[:, 1],
+                           "valid": saved.valid.copy(), "id": np.asarray(ids, dtype=np.int64)},
+                          tuple(saved.grid_shape))
+        ref = Reference(pair, left_msg, right_msg, grid=grid,
+                        right_px=saved.right_points.copy(), valid=saved.right_valid.copy())
         self.reference = ref
         self._session = _new_session(pair, saved.grid_shape, ref.left_px, ref.right_px,
                                      ref.valid, self.rig, self.params)
@@ -841,21 +865,19 @@ def _match(left_image, right_image, left_px, rig, params):
                         max_epipolar_px=params["matching.max_epipolar_px"])
 
 
-def _started_from(track: dict, reference_px: np.ndarray) -> bool:
+def _started_from(track: CameraGrid, reference_px: np.ndarray) -> bool:
     """Whether a track's reference positions are ``reference_px`` (indexed by point id)."""
     ids = track["id"]
     if ids.size == 0 or ids.max() >= len(reference_px):
         return False
     ok = track["valid"]
     expected = reference_px[ids[ok]].astype(np.float32)
-    return bool(np.array_equal(np.c_[track["x"][ok], track["y"][ok]].astype(np.float32),
-                               expected))
+    return bool(np.array_equal(track.px[ok].astype(np.float32), expected))
 
 
-def _same_grid(a: dict, b: dict) -> bool:
-    return a["grid_shape"] == b["grid_shape"] and np.array_equal(a["id"], b["id"]) and \
-        np.array_equal(np.c_[a["x"], a["y"]].astype(np.float32),
-                       np.c_[b["x"], b["y"]].astype(np.float32), equal_nan=True)
+def _same_grid(a: CameraGrid, b: CameraGrid) -> bool:
+    return a.grid_shape == b.grid_shape and np.array_equal(a["id"], b["id"]) and \
+        np.array_equal(a.px.astype(np.float32), b.px.astype(np.float32), equal_nan=True)
 
 
 def _static_broadcaster(node):

@@ -28,46 +28,39 @@ RESULTS_DEPTH = 10
 MAX_TILES = 256
 
 
+def _keep_last(depth: int, reliability: ReliabilityPolicy,
+               durability: DurabilityPolicy) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=reliability,
+                      durability=durability)
+
+
 def image_qos() -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=IMAGE_DEPTH,
-                      reliability=ReliabilityPolicy.BEST_AVAILABLE,
-                      durability=DurabilityPolicy.VOLATILE)
+    return _keep_last(IMAGE_DEPTH, ReliabilityPolicy.BEST_AVAILABLE, DurabilityPolicy.VOLATILE)
 
 
 def camera_info_qos() -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                      reliability=ReliabilityPolicy.BEST_AVAILABLE,
-                      durability=DurabilityPolicy.BEST_AVAILABLE)
+    return _keep_last(1, ReliabilityPolicy.BEST_AVAILABLE, DurabilityPolicy.BEST_AVAILABLE)
 
 
 def results_qos() -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=RESULTS_DEPTH,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
+    return _keep_last(RESULTS_DEPTH, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
 
 
 def latched_qos() -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    return _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def tiles_qos() -> QoSProfile:
     """Latched, one message kept per tracker tile (each tile is its own publisher)."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=MAX_TILES,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    return _keep_last(MAX_TILES, ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def overlay_qos() -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
+    return _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
 
 
 def publisher_qos(reliability: str) -> QoSProfile:
     """What a camera driver offers: ``reliable`` or ``best_effort``, keep last 5, volatile."""
     policy = {"reliable": ReliabilityPolicy.RELIABLE,
               "best_effort": ReliabilityPolicy.BEST_EFFORT}[reliability]
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=IMAGE_DEPTH, reliability=policy,
-                      durability=DurabilityPolicy.VOLATILE)
+    return _keep_last(IMAGE_DEPTH, policy, DurabilityPolicy.VOLATILE)
