@@ -197,3 +197,35 @@ def test_planar_check_counts_the_lens_distortion_it_ignores():
     assert check.geometry_error < 1e-9  # aligned: only the distortion costs anything
     assert 1e-4 < check.relative_error  # 2.5 px at the corners: 0.038 %
     assert max(check.alignment["max_distortion_px"]) > 2.0
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+@pytest.mark.parametrize("method", ["general", "planar"])
+def test_a_restored_reconstructor_goes_on_exactly_where_the_saved_one_was(method, side):
+    """state()/restore() keep the reference, the settings and a self-recalibration: a fresh
+    reconstructor restored from the state gives the saved one's results bit for bit. The
+    planar method after a bump is as accurate as on a rig calibrated bumped (its own ~0.3 %
+    error on a rig 0.05 deg off), not biased by the reference taken before the bump."""
+    from stereo_dic.core.stereo.triangulation import StereoReconstructor
+    rig, _ = _aligned()
+    pts, motion = _plate(), np.array([0.3e-3, -0.2e-3, 1e-3])
+    turn = rodrigues([0.0, np.deg2rad(0.05), 0.0])  # a camera bumped about its y axis
+    cam = getattr(rig, side)
+    cams = {"left": rig.left, "right": rig.right,
+            side: cam.with_pose(turn @ cam.R, turn @ cam.t)}
+    saved = StereoReconstructor(rig, method=method, output_frame="left_camera_optical_frame")
+    saved.set_reference(rig.left.project(pts), rig.right.project(pts))
+    saved.correct_camera_motion(side, turn)
+    fresh = StereoReconstructor(rig)
+    fresh.restore(saved.state())
+    px = cams["left"].project(pts + motion), cams["right"].project(pts + motion)
+    a, b = saved.update(*px), fresh.update(*px)
+    truth = np.broadcast_to(rig.left.R @ motion, a.dxyz.shape)
+    tolerance = 1e-9 if method == "general" else 5e-3 * np.linalg.norm(motion)
+    np.testing.assert_allclose(a.dxyz, truth, atol=tolerance)  # the bump corrected
+    np.testing.assert_array_equal(a.xyz, b.xyz)
+    np.testing.assert_array_equal(a.dxyz, b.dxyz)
+    assert (fresh.method, fresh.output_frame, fresh.recalibrated) == \
+        (method, "left_camera_optical_frame", side)
+    with pytest.raises(InputError, match="no reference"):
+        StereoReconstructor(rig).state()

@@ -268,6 +268,24 @@ class PointsResult:
         return float(np.mean(self.valid)) if self.valid.size else 0.0
 
 
+@dataclass(frozen=True)
+class ReconstructorState:
+    """What a ``StereoReconstructor`` needs to go on exactly where it was (``state`` /
+    ``restore``): the rig and the tracked pixels of the reference pair, the settings, and the
+    self-recalibrations applied since, in order (side, rotation). Replaying them on the
+    reference rig gives back the corrected rig, the planar plane and the frame turn."""
+
+    rig: StereoRig
+    left_px: np.ndarray
+    right_px: np.ndarray
+    valid: np.ndarray
+    method: str = "general"
+    output_frame: str = "specimen"
+    max_reprojection_px: float | None = 2.0
+    left_x_axis: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    corrections: tuple[tuple[str, np.ndarray], ...] = ()
+
+
 class StereoReconstructor:
     """Holds the reference state and turns each tracked stereo pair into 3D displacement.
 
@@ -303,6 +321,9 @@ class StereoReconstructor:
         self._reference: tuple | None = None  # xyz, reprojection error, valid as given
         self._left_turn = np.eye(3)  # reference left frame -> current (self-recalibration)
         self.recalibrated: str | None = None
+        self._given: tuple | None = None  # rig, left_px, right_px, valid of set_reference
+        self._planar_bias: np.ndarray | None = None  # (N, 3), see _planar_offset
+        self._corrections: list[tuple[str, np.ndarray]] = []
         self.output_frame = output_frame
         self.max_reprojection_px = max_reprojection_px
         self.configure(output_frame=output_frame, max_reprojection_px=max_reprojection_px)
@@ -343,12 +364,33 @@ class StereoReconstructor:
             self.rig = StereoRig(self.rig.left, moved)
         else:
             raise InputError(f"side must be 'left' or 'right', got {side!r}")
+        self._corrections.append((side, Rd.copy()))
         if self.planar is not None:
             # the same specimen plane, seen from the corrected (current) left frame
             L = self._left_turn
             self.planar = _planar_method(self.rig, L @ self.planar_plane[0],
                                          L @ self.planar_plane[1])
+            self._planar_bias = self._planar_offset()
         self.recalibrated = side
+
+    def _planar_offset(self) -> np.ndarray:
+        """The planar method's position error at each reference point under the corrected rig.
+
+        The closed form is exact only on the rig it assumes; a bumped camera breaks that, and
+        its position error (~0.3 % of the distance for a 0.05 deg pan) would read as
+        displacement, since the reference was taken before the bump. Reprojecting the
+        reference points into the corrected cameras and taking the method's error there makes
+        the reference and the later pairs share the bias, as they do without a bump."""
+        self._planar_bias = None
+        X = self._reference[0]  # the reference left frame
+        ok = np.all(np.isfinite(X), axis=1)
+        here = StereoRig.from_extrinsics(self.rig.left, self.rig.right, self.rig.R, self.rig.T)
+        now = X[ok] @ self._left_turn.T  # -> the current left frame, where `here` has its origin
+        left_px = np.full((len(X), 2), np.nan)
+        right_px = np.full((len(X), 2), np.nan)
+        left_px[ok], right_px[ok] = here.left.project(now), here.right.project(now)
+        xyz, _, _, _ = self._triangulate(left_px, right_px, ok)
+        return np.where(np.isfinite(xyz), xyz - X, 0.0)
 
     def _triangulate(self, left_px, right_px, valid):
         """xyz, reprojection error, ok and the signed epipolar distances (one undistortion
@@ -361,6 +403,8 @@ class StereoReconstructor:
         if self.planar is not None:
             xyz = np.where(np.isfinite(xyz), self.planar.points(left_px, right_px), np.nan)
         xyz = xyz @ self._left_turn  # current left frame -> the reference's (R^T x, rows)
+        if self._planar_bias is not None:
+            xyz = xyz - self._planar_bias
         ok = np.asarray(valid, dtype=bool).ravel() & np.all(np.isfinite(xyz), axis=1)
         if self.max_reprojection_px is not None:
             ok &= err <= self.max_reprojection_px
@@ -373,9 +417,12 @@ class StereoReconstructor:
         left_px = _as_points(left_px, "left_px")
         if valid is None:
             valid = np.ones(len(left_px), dtype=bool)
-        self.planar = self.planar_check = None
+        self.planar = self.planar_check = self._planar_bias = None
         self._left_turn = np.eye(3)
         self.recalibrated = None
+        self._corrections = []
+        self._given = (self.rig, left_px.copy(), np.array(right_px, dtype=np.float64),
+                       np.asarray(valid, dtype=bool).ravel().copy())
         xyz, err, ok, epi = self._triangulate(left_px, right_px, valid)
         try:
             R, origin = specimen_frame(xyz, ok, left_x_axis=self.left_x_axis)
@@ -394,6 +441,31 @@ class StereoReconstructor:
         ok = self._validate_reference()
         return self._result(np.where(ok[:, None], xyz, np.nan), err, ok, epi, zncc_left,
                             zncc_right)
+
+    def state(self) -> ReconstructorState:
+        """The reference and the corrections made since, for ``restore``."""
+        if self._given is None:
+            raise InputError("no reference state yet: call set_reference first")
+        rig, left_px, right_px, valid = self._given
+        return ReconstructorState(
+            rig, left_px.copy(), right_px.copy(), valid.copy(), self.method,
+            self.output_frame, self.max_reprojection_px, tuple(self.left_x_axis),
+            tuple((side, R.copy()) for side, R in self._corrections))
+
+    def restore(self, state: ReconstructorState) -> None:
+        """Take up a saved state: later ``update`` calls give what the saved reconstructor
+        would have given."""
+        if state.method not in RECONSTRUCTIONS:
+            raise InputError(f"method must be one of {RECONSTRUCTIONS}, got {state.method!r}")
+        self.rig, self.method = state.rig, state.method
+        self.left_x_axis = state.left_x_axis
+        self._reference = self._given = None
+        self._corrections = []
+        self.configure(output_frame=state.output_frame,
+                       max_reprojection_px=state.max_reprojection_px)
+        self.set_reference(state.left_px, state.right_px, state.valid)
+        for side, rotation in state.corrections:
+            self.correct_camera_motion(side, rotation)
 
     def _validate_reference(self) -> np.ndarray:
         """Reference points and frame under the current settings."""
