@@ -10,11 +10,16 @@ import json
 
 import numpy as np
 import pytest
-from nodes_helpers import outputs_by_stamp, process_bag
+from nodes_helpers import frames_by_stamp, outputs_by_stamp, process_bag
 
 from stereo_dic.cli.main import main as cli
-from stereo_dic.nodes import clouds
+from stereo_dic.core import state as st
+from stereo_dic.errors import InputError
+from stereo_dic.nodes import clouds, graph
+from stereo_dic.nodes.graph import NodeSpec
+from stereo_dic.nodes.offline import OfflineGraph
 from stereo_dic.ros.bag import read_messages
+from stereo_dic.ros.image import stamp_to_ns
 from stereo_dic.synthetic.truth import load_truth
 
 pytestmark = pytest.mark.ros
@@ -23,12 +28,17 @@ FRAMES, BUMP_AT, BUMP_DEG = 6, 3, 0.05
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("bump")
-    bag = tmp / "bump"
+def bag(tmp_path_factory):
+    bag = tmp_path_factory.mktemp("bump") / "bump"
     assert cli(["make-bag", "camera-bump", "--out", str(bag), "--width", "320", "--height",
                 "256", "--frames", str(FRAMES), "--bump-frame", str(BUMP_AT), "--bump-deg",
                 str(BUMP_DEG), "--quiet"]) == 0
+    return bag
+
+
+@pytest.fixture(scope="module")
+def runs(bag):
+    tmp = bag.parent
     params = tmp / "recalibrate.yaml"
     params.write_text("/**:\n  ros__parameters:\n    health.self_recalibration: rotation\n")
     return (load_truth(bag), process_bag(bag, tmp / "on", "--params", str(params)),
@@ -89,3 +99,65 @@ def test_without_it_the_pairs_after_the_bump_are_flagged_and_wrong(runs):
     assert summary["recalibrated"] == []
     flagged = ["camera_moved" in f["warnings"] for f in summary["frames"]]
     assert flagged == [k >= BUMP_AT for k in range(FRAMES)]
+
+
+class _Graph:
+    """The stereo graph in-process with self-recalibration on (and a state folder)."""
+
+    def __init__(self, frames, state_dir=None, resume: bool = False) -> None:
+        extra = {"health.self_recalibration": "rotation"}
+        if state_dir is not None:
+            extra |= {"state_dir": str(state_dir), "resume": resume}
+        self.frames, self.points = frames, {}
+        self.g = OfflineGraph([NodeSpec(s.kind, s.name, {**s.params, **extra})
+                               if s.kind in ("tracker", "stereo") else s
+                               for s in graph.stereo_graph()])
+        self.g.bus.listeners.append(self._listen)
+        for side in ("left", "right"):
+            topic = f"/stereo/{side}/camera_info"
+            self.g.deliver(topic, frames[0][1][topic])
+
+    def _listen(self, topic, msg) -> None:
+        if topic == "/stereo/dic/points":
+            self.points[stamp_to_ns(msg.header.stamp)] = msg
+
+    def pairs(self, ks) -> None:
+        for k in ks:
+            for side in ("left", "right"):
+                topic = f"/stereo/{side}/image_raw"
+                self.g.deliver(topic, self.frames[k][1][topic])
+
+
+def test_a_resumed_stereo_node_keeps_the_self_recalibration(bag, tmp_path):
+    """Stopped after the bump was corrected, resumed from its state folder: the later pairs
+    are triangulated with the corrected rig, exactly as in an uninterrupted run (without the
+    saved correction they would be ~1 mm off, see the test above)."""
+    frames = frames_by_stamp(bag)
+    straight = _Graph(frames)
+    straight.pairs(range(FRAMES))
+    straight.g.close()
+    first = _Graph(frames, tmp_path / "state")
+    first.pairs(range(BUMP_AT + 1))  # the bump and its correction
+    first.g.close()
+    saved = tmp_path / "state" / "stereo_node"
+    (side, rotation), = st.load_corrections(saved, st.load_reference_state(saved))
+    assert side == "right"
+    assert np.degrees(np.arccos((np.trace(rotation) - 1) / 2)) == pytest.approx(BUMP_DEG,
+                                                                                abs=0.002)
+    second = _Graph(frames, tmp_path / "state", resume=True)
+    session = second.g.node("stereo_node")._session
+    assert session.reconstructor.recalibrated == "right"
+    assert session.recalibrated.startswith("right 0.05")
+    second.pairs(range(BUMP_AT + 1, FRAMES))
+    second.g.close()
+    assert sorted(second.points) == [frames[k][0] for k in range(BUMP_AT + 1, FRAMES)]
+    for stamp, msg in second.points.items():
+        a, _ = clouds.read(msg, clouds.POINT_FIELDS)
+        b, _ = clouds.read(straight.points[stamp], clouds.POINT_FIELDS)
+        np.testing.assert_array_equal(a["valid"], b["valid"])
+        for name in ("x", "y", "z", "dx", "dy", "dz"):
+            np.testing.assert_array_equal(a[name][a["valid"]], b[name][b["valid"]])
+    # a damaged corrections file is refused, never half-used
+    (saved / st.CORRECTIONS).write_text('{"format": "stereo_dic.reference_state"')
+    with pytest.raises(InputError, match="corrupt"):
+        _Graph(frames, tmp_path / "state", resume=True)

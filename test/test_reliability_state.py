@@ -89,6 +89,25 @@ def test_a_second_save_replaces_the_first_and_clears_its_progress(tmp_path):
     assert len(list((tmp_path / "state").glob("ref-*"))) == 1
 
 
+def test_self_recalibrations_round_trip_exactly_and_belong_to_their_reference(tmp_path):
+    from stereo_dic.core.stereo.camera import rodrigues
+    folder, first = tmp_path / "state", _save(tmp_path)
+    assert st.load_corrections(folder, first) == []
+    turns = [("right", rodrigues([0.0, 8.7e-4, 0.0])), ("left", rodrigues([1e-4, 0.0, 3e-4]))]
+    st.save_corrections(folder, first, turns)
+    loaded = st.load_corrections(folder, first)
+    assert [s for s, _ in loaded] == ["right", "left"]
+    for (_, a), (_, b) in zip(turns, loaded, strict=True):
+        np.testing.assert_array_equal(a, b)  # bit for bit: the resumed rig is the same rig
+    second = _save(tmp_path, params={"tracker.subset_size": 25})  # a new reference
+    assert st.load_corrections(folder, second) == [] and not (folder / st.CORRECTIONS).exists()
+    st.save_corrections(folder, second, [("right", 2 * np.eye(3))])  # not a rotation
+    with pytest.raises(InputError, match="corrupt"):
+        st.load_corrections(folder, second)
+    st.clear_state(folder)
+    assert not (folder / st.CORRECTIONS).exists()
+
+
 def test_progress_round_trip_keeps_nan(tmp_path):
     s = _save(tmp_path)
     d = np.arange(48, dtype=float).reshape(24, 2) / 7

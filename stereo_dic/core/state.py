@@ -11,6 +11,7 @@ took a new reference would measure displacements from the wrong state. Layout::
     STATE_DIR/ref-<fp16>/points.npz      points, valid, ids, right_points, right_valid
     STATE_DIR/ref-<fp16>/calibration/left.yaml, right.yaml   (camera_calibration_parsers)
     STATE_DIR/progress.json        last frame done + its displacement (optional warm start)
+    STATE_DIR/corrections.json     self-recalibrations applied since (side, rotation), in order
 
 Writes are atomic: the new ``ref-*`` folder is complete (and fsynced) before ``CURRENT`` is
 replaced by a rename, so a crash at any moment leaves the old state or the new one, never a
@@ -27,7 +28,7 @@ import json
 import math
 import shutil
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -45,6 +46,7 @@ VERSION = 1
 CURRENT = "CURRENT"
 MANIFEST = "manifest.json"
 PROGRESS = "progress.json"
+CORRECTIONS = "corrections.json"
 _ARRAYS = "points.npz"
 
 
@@ -131,7 +133,8 @@ def save_reference_state(state_dir: str | Path, *, left_image: np.ndarray, point
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    (root / PROGRESS).unlink(missing_ok=True)  # progress belongs to the previous reference
+    for name in (PROGRESS, CORRECTIONS):  # they belong to the previous reference
+        (root / name).unlink(missing_ok=True)
     write_atomic(root / CURRENT, json.dumps({"format": FORMAT, "version": VERSION,
                                               "dir": final.name, "fingerprint": fingerprint}))
     sync_folder(root)
@@ -162,10 +165,45 @@ def save_progress(state_dir: str | Path, state: ReferenceState, *, stamp_ns: int
     write_atomic(Path(state_dir) / PROGRESS, json.dumps(doc), durable=False)
 
 
+def save_corrections(state_dir: str | Path, state: ReferenceState,
+                     corrections: Sequence[tuple[str, np.ndarray]]) -> None:
+    """Record the self-recalibrations applied under ``state`` (all of them, in order; durable:
+    unlike progress, a lost correction would make a resumed node measure with the wrong rig)."""
+    doc = {"format": FORMAT, "version": VERSION, "fingerprint": state.fingerprint,
+           "corrections": [{"side": side, "rotation": np.asarray(R, np.float64).tolist()}
+                           for side, R in corrections]}
+    write_atomic(Path(state_dir) / CORRECTIONS, json.dumps(doc))
+
+
+def load_corrections(state_dir: str | Path,
+                     state: ReferenceState) -> list[tuple[str, np.ndarray]]:
+    """The self-recalibrations saved under ``state`` ([] when none); InputError when the file
+    is unreadable (resuming without them would triangulate with the rig before the bump)."""
+    path = Path(state_dir) / CORRECTIONS
+    if not path.is_file():
+        return []
+    hint = f"delete {path} to resume with the calibration as given, or start a new test"
+    doc = _read_json(path, hint)
+    _check_format(doc, path, hint)
+    if doc.get("fingerprint") != state.fingerprint:
+        return []  # written under another reference (a crash between the two writes)
+    out = []
+    try:
+        for c in doc["corrections"]:
+            R = np.array(c["rotation"], dtype=np.float64).reshape(3, 3)
+            if c["side"] not in ("left", "right") or not np.allclose(R @ R.T, np.eye(3),
+                                                                     atol=1e-9):
+                raise ValueError(f"not a camera rotation: {c}")
+            out.append((str(c["side"]), R))
+    except (KeyError, TypeError, ValueError) as e:
+        raise InputError(f"{path} is corrupt ({e}); {hint}") from None
+    return out
+
+
 def clear_state(state_dir: str | Path) -> None:
     """Forget the saved state (a new test starts): removes only what this module wrote."""
     root = Path(state_dir)
-    for name in (CURRENT, PROGRESS):
+    for name in (CURRENT, PROGRESS, CORRECTIONS):
         (root / name).unlink(missing_ok=True)
     if root.is_dir():
         _remove_leftovers(root, keep="")

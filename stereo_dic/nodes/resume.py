@@ -40,6 +40,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from stereo_dic.core.files import write_json
 from stereo_dic.errors import BagError, InputError
 
@@ -306,8 +308,9 @@ def _folder_digest(folder: str | Path | None) -> str | None:
 #   tracker_node: ``load_tracker_reference`` at start (resume: the saved reference and warm
 #   start, else the old state is forgotten), ``save_tracker_reference`` when it takes a
 #   reference, ``save_tracker_progress`` after each frame (all on its worker thread).
-#   stereo_node: ``load_stereo_reference`` at start, ``save_stereo_reference`` after the
-#   reference pair is matched.
+#   stereo_node: ``load_stereo_reference`` (+ ``load_stereo_corrections``) at start,
+#   ``save_stereo_reference`` after the reference pair is matched, ``save_stereo_corrections``
+#   after a self-recalibration.
 
 def state_dir_of(node) -> Path | None:
     """``state_dir/<node name>`` when the node keeps its state, else None."""
@@ -356,10 +359,15 @@ def save_tracker_reference(node, session):
     if folder is None:
         return None
     tr = session.tracker
+    now = tr.state()
+    # the points' validity as given to the tracker, not its ``inside`` (which also holds the
+    # texture test): given back, ``inside`` would narrow the texture statistics, and the
+    # resumed tracker would converge ~1e-8 px elsewhere instead of exactly where it was
+    given = np.ones(len(tr.points), bool) if now.valid is None else now.valid
     return st.save_reference_state(
-        folder, left_image=tr.state().reference_image, points=tr.points,
+        folder, left_image=now.reference_image, points=tr.points,
         grid_shape=session.tile_shape,
-        valid=tr.inside, reference_stamp_ns=session.reference_ns, ids=session.ids,
+        valid=given, reference_stamp_ns=session.reference_ns, ids=session.ids,
         params=reference_params(node))
 
 
@@ -395,13 +403,34 @@ def load_stereo_reference(node, rig):
 
 
 def save_stereo_reference(node, *, left_image, right_image, left_px, right_px, valid,
-                          grid_shape, stamp_ns: int, ids, rig) -> None:
-    """Stereo: save the matched reference pair, its seeds and the calibration in use."""
+                          grid_shape, stamp_ns: int, ids, rig):
+    """Stereo: save the matched reference pair, its seeds and the calibration in use; returns
+    the saved state (None: not kept)."""
     from stereo_dic.core import state as st
     folder = state_dir_of(node)
     if folder is None:
-        return
-    st.save_reference_state(
+        return None
+    return st.save_reference_state(
         folder, left_image=left_image, right_image=right_image, points=left_px,
         grid_shape=grid_shape, valid=valid, reference_stamp_ns=stamp_ns, right_points=right_px,
         right_valid=valid, ids=ids, rig=rig, params=reference_params(node))
+
+
+def save_stereo_corrections(node, saved, corrections) -> None:
+    """Stereo: record the self-recalibrations applied under the saved reference ``saved``."""
+    from stereo_dic.core import state as st
+    folder = state_dir_of(node)
+    if folder is not None and saved is not None:
+        st.save_corrections(folder, saved, corrections)
+
+
+def load_stereo_corrections(node, saved) -> list:
+    """Stereo resume: the self-recalibrations saved with the reference ``saved`` (in order)."""
+    from stereo_dic.core import state as st
+    folder = state_dir_of(node)
+    corrections = st.load_corrections(folder, saved) if folder is not None else []
+    if corrections:
+        node.get_logger().warn(
+            f"resumed {len(corrections)} self-recalibration(s) of the "
+            f"{', '.join(side for side, _ in corrections)} camera from {folder}")
+    return corrections

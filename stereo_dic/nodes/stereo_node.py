@@ -251,6 +251,7 @@ class Session:
     monitor_started: bool = False
     applied_motion: object = None  # the monitor's CameraMotion last corrected for
     recalibrated: str = ""  # "<camera> <angle> deg" once the extrinsics were corrected
+    saved: object = None  # the core.state.ReferenceState kept in state_dir (None: not kept)
 
 
 @dataclass(frozen=True)
@@ -363,7 +364,7 @@ class StereoNode(DicNode):
         self._tick_timer = self.create_timer(TICK_S, self.guard(self._tick, "timer"))
         saved = resume.load_stereo_reference(self, self.rig)  # state_dir + resume
         if saved is not None:
-            self.resume(saved)
+            self.resume(saved, resume.load_stereo_corrections(self, saved))
         self._show_state()
 
     def _new_schedule(self) -> PairScheduler:
@@ -699,7 +700,7 @@ class StereoNode(DicNode):
         self.get_logger().info(
             f"reference pair {ref.pair.left_ns}: {int(valid.sum())}/{valid.size} points "
             f"matched in {1e3 * (now_s() - t0):.0f} ms")
-        resume.save_stereo_reference(
+        self._session.saved = resume.save_stereo_reference(
             self, left_image=np.array(left), right_image=np.array(right), left_px=left_px,
             right_px=right_px, valid=valid, grid_shape=grid.grid_shape,
             stamp_ns=ref.pair.left_ns, ids=grid["id"], rig=rig)
@@ -726,6 +727,7 @@ class StereoNode(DicNode):
         motion = _recalibrate(session, self.params["health.self_recalibration"])
         if motion is not None:  # this pair again, with the corrected extrinsics
             result = rec.update(left_px, right_px, valid, lt["zncc"], rt["zncc"])
+            resume.save_stereo_corrections(self, session.saved, rec.state().corrections)
         header = job.header
         self.emit(topics.REL_POINTS, clouds.make(header.stamp, result.frame,
                                                  session.grid_shape, {
@@ -765,10 +767,11 @@ class StereoNode(DicNode):
         return Triangulated(notice)
 
     # ------------------------------------------------------------------ restart
-    def resume(self, saved) -> None:
+    def resume(self, saved, corrections=()) -> None:
         """Take up a saved reference pair (``core.state.ReferenceState`` with seeds and
         calibration) and announce it again, so trackers that restarted without a state of
-        their own join it. A self-recalibration made before is not kept: it is detected again."""
+        their own join it. ``corrections``: the self-recalibrations made under it (side,
+        rotation), applied again in order."""
         self.rig = saved.rig
         pair = Pair(saved.reference_stamp_ns, saved.reference_stamp_ns)
         n = len(saved.points)
@@ -785,6 +788,11 @@ class StereoNode(DicNode):
         self.reference = ref
         self._session = _new_session(pair, saved.grid_shape, ref.left_px, ref.right_px,
                                      ref.valid, self.rig, self.params)
+        self._session.saved = saved
+        for side, rotation in corrections:
+            self._session.reconstructor.correct_camera_motion(side, rotation)
+            angle = np.degrees(np.linalg.norm(rotation_vector(rotation)))
+            self._session.recalibrated = f"{side} {angle:.4f} deg"
         self.phase = "tracking"
         self.schedule.begin(pair, time.monotonic(), ready=SIDES, reference_tracked=True)
         for side, msg in (("left", left_msg), ("right", right_msg)):
