@@ -6,6 +6,10 @@ own, while an independent subscriber (``Watcher``, in this process) records ever
 cloud, the reference pair (``right/dic/seeds``) and when each left image and each cloud
 arrived. Nothing is overridden: the nodes run with their default parameters and QoS unless a
 params file is given.
+
+Each run is a start of the graph after the first one on the machine: numba's kernel cache is
+filled before (``warm_kernel_cache``). The first start after an install compiles for about
+20 s before the nodes subscribe (docs/live.md); test_tracking_warmup covers that start.
 """
 from __future__ import annotations
 
@@ -34,6 +38,22 @@ class Received:
     image_at: dict[int, float] = field(default_factory=dict)  # stamp -> left image arrival
     reference_ns: int | None = None
     diagnostics: dict[str, dict[str, str]] = field(default_factory=dict)  # node -> values
+
+
+_CACHE_WARM = False
+
+
+def warm_kernel_cache() -> None:
+    """Compile the default tracker and stereo-matching kernels into numba's on-disk cache
+    (``NUMBA_CACHE_DIR``, inherited by the graph's processes), once per test process."""
+    global _CACHE_WARM
+    if _CACHE_WARM:
+        return
+    from stereo_dic.core.tracking.tracker import TrackerSettings
+    from stereo_dic.core.tracking.warmup import warm_up
+    warm_up(TrackerSettings(), given_points=True)
+    warm_up(TrackerSettings(shape_function="quadratic"), given_points=True)
+    _CACHE_WARM = True
 
 
 class Watcher:
@@ -124,6 +144,7 @@ class LiveRun:
         self.watcher: Watcher | None = None
 
     def __enter__(self) -> LiveRun:
+        warm_kernel_cache()
         self._log = open(self.log_path, "w")  # noqa: SIM115 - closed in __exit__
         self.watcher = Watcher(int(self.env["ROS_DOMAIN_ID"]), self.namespace)
         if self.graph_first:
@@ -185,13 +206,6 @@ def bag_from(bag: Path, out: Path, first_stamp_ns: int) -> Path:
 def bag_stamps(pairs: int, rate_hz: float) -> list[int]:
     """The stamps of ``synthetic.plate_stream.write_plate_bag``."""
     return [1_000_000_000 + round(k * 1e9 / rate_hz) for k in range(pairs)]
-
-
-def grid_params(folder: Path, step: int) -> Path:
-    """A params file that sets the measurement grid only."""
-    path = folder / f"grid_step{step}.yaml"
-    path.write_text(f"/**:\n  ros__parameters:\n    tracker.step: {step}\n")
-    return path
 
 
 def offline_from(bag: Path, reference_ns: int, folder: Path, *options: str) -> dict[int, object]:

@@ -4,11 +4,8 @@ waiting for anybody (the nodes are still starting). An
 independent subscriber records dic/points; the results are compared with `stereo-dic process`
 of the same bag from the live graph's reference pair.
 
-Every parameter and every QoS is the default but the measurement grid: ``tracker.step: 20``,
-about 1,800 points per camera, the density of the throughput benchmark (docs/live.md). The
-default grid (step 10: 7,500 points at 1024 x 768) is tracked at about 3.5 pairs/s on this
-2-core machine, below a 5 Hz camera; with it the graph degrades as at 10 Hz here (the slow
-variants test it).
+Every parameter and every QoS is the default (the default grid: subset 21, step 10, 7,500
+points per camera at 1024 x 768), and the player does not wait for the graph.
 
 At 5 Hz the graph keeps up: nearly every pair after the reference arrives, with the values of
 the offline run. At 10 Hz it cannot: it drops whole pairs, counts them, and every pair it does
@@ -18,14 +15,13 @@ older guess, so the values differ within the measurement's noise, not more).
 from __future__ import annotations
 
 import pytest
-from live_harness import LiveRun, bag_stamps, compare, grid_params, offline_from
+from live_harness import LiveRun, bag_stamps, compare, offline_from
 
 from stereo_dic.synthetic.plate_stream import ping_pong, rigid_motions, write_plate_bag
 
 pytestmark = pytest.mark.ros
 PAIRS = 100
 RATE_HZ = 10.0
-STEP = 20
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +33,7 @@ def bag(tmp_path_factory):
 
 
 def live_run(bag, tmp_path, ros_env, rate: float):
-    with LiveRun(bag, tmp_path / "live.log", ros_env, rate=rate,
-                 params=grid_params(tmp_path, STEP)) as run:
+    with LiveRun(bag, tmp_path / "live.log", ros_env, rate=rate) as run:
         run.play()
         rc = run.wait_played(timeout=PAIRS / (RATE_HZ * rate) + 60, settle_s=6.0)
         log = run.log()
@@ -49,8 +44,7 @@ def live_run(bag, tmp_path, ros_env, rate: float):
 
 
 def offline(bag, got, tmp_path):
-    return offline_from(bag, got.reference_ns, tmp_path, "--params",
-                        str(grid_params(tmp_path, STEP)))
+    return offline_from(bag, got.reference_ns, tmp_path)
 
 
 def test_at_5_hz_nearly_every_pair_arrives_with_the_offline_values(bag, tmp_path, ros_env):

@@ -1,6 +1,6 @@
 """The live graph under the conditions of a real rig (slow): the cameras already streaming when
 the nodes start, a tracker process killed mid-stream, the nodes composed in one process, tiles
-as separate processes, 5 Mpx images at 5 Hz, and the default measurement grid. Each run is
+as separate processes, 5 Mpx images at 5 Hz; every parameter at its default. Each run is
 compared with `stereo-dic process` of the same bag from the live reference pair (see
 test_live.py for the assertions' meaning)."""
 from __future__ import annotations
@@ -14,7 +14,6 @@ from live_harness import (
     LiveRun,
     bag_stamps,
     compare,
-    grid_params,
     offline_from,
 )
 
@@ -22,7 +21,6 @@ from stereo_dic.synthetic.plate_stream import rigid_motions, write_plate_bag
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 RATE_HZ = 10.0
-STEP = 20
 
 
 @pytest.fixture(scope="module")
@@ -50,14 +48,12 @@ def _nearly_all_as_offline(bag, got, log, tmp_path, pairs, *options):
     delivered = [s for s in after if s in got.points]
     assert len(delivered) >= 0.9 * len(after), f"{len(delivered)}/{len(after)}\n{log[-3000:]}"
     gaps = [s for s in after if s not in got.points]
-    offline = offline_from(bag, got.reference_ns, tmp_path, "--params",
-                           str(grid_params(tmp_path, STEP)), *options)
+    offline = offline_from(bag, got.reference_ns, tmp_path, *options)
     compare(got.points, offline, delivered, exact_until=gaps[0] if gaps else after[-1])
 
 
 def test_a_stream_that_runs_before_the_nodes_start(bag, tmp_path, ros_env):
-    with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5, graph_first=False,
-                 params=grid_params(tmp_path, STEP)) as run:
+    with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5, graph_first=False) as run:
         run.play()
         run.watcher.spin(4.0)  # the cameras run; then the lab starts the graph
         run.start_graph()
@@ -69,7 +65,6 @@ def test_a_best_effort_camera_driver(bag, tmp_path, ros_env):
     """The player offers the images best effort, as a sensor-data driver does (with the
     large-image profile, as docs/live.md asks of such a driver)."""
     with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5,
-                 params=grid_params(tmp_path, STEP),
                  play_args=("--reliability", "best_effort")) as run:
         run.play()
         got, log = _run(run, 100, 0.5)
@@ -77,16 +72,14 @@ def test_a_best_effort_camera_driver(bag, tmp_path, ros_env):
 
 
 def test_the_nodes_composed_in_one_process(bag, tmp_path, ros_env):
-    with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5, processes=False,
-                 params=grid_params(tmp_path, STEP)) as run:
+    with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5, processes=False) as run:
         run.play()
         got, log = _run(run, 100, 0.5)
     _nearly_all_as_offline(bag, got, log, tmp_path, 100)
 
 
 def test_tiles_as_separate_processes(bag, tmp_path, ros_env):
-    with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5, tiles=2,
-                 params=grid_params(tmp_path, STEP)) as run:
+    with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5, tiles=2) as run:
         run.play()
         got, log = _run(run, 100, 0.5)
     _nearly_all_as_offline(bag, got, log, tmp_path, 100, "--tiles", "2")
@@ -105,32 +98,35 @@ def _node_pid(run: LiveRun, name: str) -> int | None:
 
 
 def test_a_tracker_killed_mid_stream_is_restarted_and_rejoins(bag, tmp_path, ros_env):
-    """SIGKILL (no clean-up) of the right tracker after 40 % of the stream: `stereo-dic run`
-    starts it again, it takes up the current reference from the latched topics by itself,
-    and the rest of the stream is measured as accurately as offline."""
+    """SIGKILL (no clean-up) of the right tracker 20 pairs into the stream: `stereo-dic run`
+    starts it again, it takes up the current reference from the latched topics by itself
+    within a few seconds, and from then on the graph keeps up, as accurately as offline."""
     killed: list[int] = []
 
     def kill_when_due(run):
         got = run.watcher.got
-        if killed or got.reference_ns is None or len(got.points) < 30:
+        if killed or got.reference_ns is None or len(got.points) < 20:
             return
         pid = _node_pid(run, "right_tracker")
         if pid is not None:
             os.kill(pid, signal.SIGKILL)
             killed.append(max(got.points))
 
-    with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5,
-                 params=grid_params(tmp_path, STEP)) as run:
+    with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5) as run:
         run.play()
         got, log = _run(run, 100, 0.5, during=kill_when_due)
     assert killed, log[-3000:]
     assert "right_tracker exited" in log and "starting it again" in log, log[-3000:]
     after = [s for s in bag_stamps(100, RATE_HZ) if s > killed[0]]
-    late = after[len(after) // 2:]  # after the restart had time to happen
+    back = next((s for s in after if s in got.points), None)
+    # back within 10 s of wall clock (5 s of bag time at rate 0.5): a new process on a loaded
+    # 2-core machine starts, discovers, takes the latched reference and tracks from the seeds
+    # (3-6 s seen here)
+    assert back is not None and back - killed[0] <= 5e9, (back, killed, log[-3000:])
+    late = [s for s in after if s >= back]
     delivered = [s for s in late if s in got.points]
     assert len(delivered) >= 0.9 * len(late), f"{len(delivered)}/{len(late)}\n{log[-3000:]}"
-    offline = offline_from(bag, got.reference_ns, tmp_path, "--params",
-                           str(grid_params(tmp_path, STEP)))
+    offline = offline_from(bag, got.reference_ns, tmp_path)
     # the restarted tracker started again from the reference, not from the last frame
     compare(got.points, offline, delivered, exact_until=None)
 
@@ -148,8 +144,7 @@ def test_5_mpx_at_5_hz_degrades_by_dropping_whole_pairs(tmp_path, ros_env):
     motions = rigid_motions(20, step_m=(4e-5, 2e-5, 6e-5))
     order = ping_pong(20, pairs)
     write_plate_bag(bag, motions, width=2448, height=2048, rate_hz=RATE_HZ, order=order)
-    with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5,
-                 params=grid_params(tmp_path, STEP)) as run:
+    with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5) as run:
         run.play()
         got, log = _run(run, pairs, 0.5)
     stamps = bag_stamps(pairs, RATE_HZ)
@@ -168,16 +163,3 @@ def test_5_mpx_at_5_hz_degrades_by_dropping_whole_pairs(tmp_path, ros_env):
         assert a["valid"].mean() > 0.85, stamp  # complete, not half tracked
         assert abs(np.median(a["dz"][a["valid"]]) - truth) < 3e-6, stamp
 
-
-def test_the_default_grid_at_5_hz_degrades_gracefully(bag, tmp_path, ros_env):
-    """Every parameter at its default (7,500 points per camera): more than this machine
-    tracks at 5 Hz, so pairs are dropped whole and what is published is right."""
-    with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5) as run:
-        run.play()
-        got, log = _run(run, 100, 0.5)
-    after = [s for s in bag_stamps(100, RATE_HZ) if s >= got.reference_ns]
-    delivered = [s for s in after if s in got.points]
-    assert len(delivered) >= 10, log[-3000:]
-    assert max(delivered) >= after[-1] - 10 * 1e9 / RATE_HZ, (delivered, log[-3000:])
-    offline = offline_from(bag, got.reference_ns, tmp_path)
-    compare(got.points, offline, delivered, exact_until=None)

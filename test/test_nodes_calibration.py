@@ -114,6 +114,15 @@ def test_live_calibrate_answers_at_once_and_the_node_keeps_serving(calibration_b
             while node.worker.busy() and time.monotonic() < deadline:
                 executor.spin_once(timeout_sec=0.02)
         assert len(node.calibrator.views) >= 6
+        # a rig's calibration takes seconds; these 10 small views take a fraction of one,
+        # too short to see whether the executor kept serving: make the work last 1.5 s
+        real_calibrate = node.calibrator.calibrate
+
+        def slow_calibrate():
+            time.sleep(1.5)
+            return real_calibrate()
+
+        node.calibrator.calibrate = slow_calibrate
         ticks = []
         node.create_timer(0.05, lambda: ticks.append(time.monotonic()))
         t0 = time.monotonic()
@@ -126,10 +135,11 @@ def test_live_calibrate_answers_at_once_and_the_node_keeps_serving(calibration_b
             executor.spin_once(timeout_sec=0.05)
         took = time.monotonic() - t0
         assert node.calibration is not None and node.health.state.startswith("calibrated")
-        assert took > 2 * answered
+        assert took > 1.5 and took > 2 * answered
         # the executor kept serving while the worker calibrated: the timer ran throughout
-        gaps = [b - a for a, b in zip(ticks, ticks[1:], strict=False)]
-        assert len(ticks) > took / 0.05 / 3 and max(gaps) < 1.0, (len(ticks), max(gaps))
+        times = [t0, *ticks, t0 + took]
+        gaps = [b - a for a, b in zip(times, times[1:], strict=False)]
+        assert len(ticks) > took / 0.05 / 3 and max(gaps) < 0.5, (len(ticks), max(gaps))
         baseline = -node.infos[1].p[3] / node.infos[1].p[0]
         assert baseline == pytest.approx(truth.rig.baseline, rel=1e-3)
         node.destroy_node()

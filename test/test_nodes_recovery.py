@@ -34,9 +34,9 @@ def frames(tmp_path_factory):
 
 
 class Run:
-    def __init__(self, frames) -> None:
+    def __init__(self, frames, *, tiles: int = 1) -> None:
         self.frames = frames
-        self.g = OfflineGraph(graph.stereo_graph())
+        self.g = OfflineGraph(graph.stereo_graph(tiles=tiles))
         self.points: dict[int, object] = {}
         self.warnings: list[str] = []  # what /diagnostics said at WARN or worse
         self.g.bus.listeners.append(self._listen)
@@ -132,23 +132,39 @@ def test_stamps_that_jump_back_start_a_new_reference(frames):
         assert np.abs(np.median(_dz(run.points[stamp])) - MOTIONS[k].translation[2]) < 2e-6
 
 
-def test_a_requested_image_that_never_came_is_answered_at_once(frames):
-    """The right tracker misses an image the stereo node has: it answers 'not tracked' as soon
-    as a later image arrives, the pair is dropped, and the next pairs go on."""
-    run = Run(frames)
+def _one_image_missed(frames, tracker: str, *, tiles: int = 1):
+    """Pairs 0-7, but ``tracker``'s connection drops the right image of pair 3."""
+    run = Run(frames, tiles=tiles)
     for k in range(3):
         run.pair(k)
-    right = run.g.node("right_tracker")
-    run.g.bus.detach(right)  # the right tracker's connection drops one image
+    node = run.g.node(tracker)
+    run.g.bus.detach(node)
     run.g.deliver(f"{NS}/right/image_raw", frames[3][1][f"{NS}/right/image_raw"])
-    run.g.bus.attach(right)
+    run.g.bus.attach(node)
     run.g.deliver(f"{NS}/left/image_raw", frames[3][1][f"{NS}/left/image_raw"])
     for k in range(4, N):
         run.pair(k)
     stereo = run.g.node("stereo_node")
     stereo.publish_health()
     run.close()
-    assert frames[3][0] not in run.points
+    return run, node, stereo
+
+
+def test_a_requested_image_that_never_came_is_answered_at_once(frames):
+    """The right tracker misses an image the stereo node has: it answers 'not tracked' as soon
+    as a later image arrives, the pair is dropped, and the next pairs go on."""
+    run, right, stereo = _one_image_missed(frames, "right_tracker")
     assert sorted(run.points) == [f[0] for f in frames if f[0] != frames[3][0]]
     assert stereo.health.dropped_by_cause == {"not_tracked": 1}
     assert right.health.dropped_by_cause == {"not_received": 1}
+
+
+def test_a_tile_that_missed_its_image_drops_the_pair_whole(frames):
+    """Two tiles per camera, one of them misses an image: the pair is dropped and counted, not
+    published with that tile's half of the grid invalid."""
+    run, tile, stereo = _one_image_missed(frames, "right_tracker_0", tiles=2)
+    assert sorted(run.points) == [f[0] for f in frames if f[0] != frames[3][0]]
+    assert stereo.health.dropped_by_cause == {"not_tracked": 1}
+    valid = [clouds.read(m, ("z",))[0]["valid"].mean() for m in run.points.values()]
+    assert min(valid) > 0.8, valid
+    assert tile.health.dropped_by_cause == {"not_received": 1}

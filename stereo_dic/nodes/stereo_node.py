@@ -193,6 +193,8 @@ class CameraGrid:
 
     fields: dict[str, np.ndarray]
     grid_shape: tuple[int, int]
+    #: a tile (or the one tracker) has no valid point: its "not tracked" answer
+    untracked: bool = False
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.fields[name]
@@ -294,8 +296,9 @@ class _TileMerger:
 def _merge(tiles: list[tuple[dict, tuple[int, int]]]) -> CameraGrid:
     """Tiles (bands of rows with ``id``, each with its grid shape) -> one full grid, ordered
     by id."""
+    untracked = any(not t["valid"].any() for t, _ in tiles)
     if len(tiles) == 1:
-        return CameraGrid(*tiles[0])
+        return CameraGrid(*tiles[0], untracked=untracked)
     cols = tiles[0][1][1]
     arrays = [t for t, _ in tiles]
     ids = np.concatenate([t["id"] for t in arrays])
@@ -308,7 +311,7 @@ def _merge(tiles: list[tuple[dict, tuple[int, int]]]) -> CameraGrid:
         merged = np.empty(n, dtype=arrays[0][key].dtype)
         merged[ids] = np.concatenate([t[key] for t in arrays])
         out[key] = merged
-    return CameraGrid(out, (n // cols, cols))
+    return CameraGrid(out, (n // cols, cols), untracked=untracked)
 
 
 class StereoNode(DicNode):
@@ -322,6 +325,7 @@ class StereoNode(DicNode):
         if self.params["calibration_dir"]:
             from stereo_dic.ros.camera_info import load_calibration_dir
             self.rig = load_calibration_dir(self.params["calibration_dir"])
+        self.warm_up(_matching_settings(self.params), given_points=True)
         # executor thread
         self.images: dict[str, OrderedDict[int, Image]] = {s: OrderedDict() for s in SIDES}
         self.reference: Reference | None = None
@@ -582,9 +586,10 @@ class StereoNode(DicNode):
         if left is None or right is None:
             return
         (lh, lt), (_, rt) = left, right
-        if not (lt["valid"].any() and rt["valid"].any()):
+        if lt.untracked or rt.untracked:
             # a tracker could not track its image (lost on the way, refused, failed): it
-            # answered with an all-invalid track, so the cameras move on at once
+            # answered at once, so the cameras move on; with tiles, the pair is dropped whole
+            # rather than published with one tile's band missing
             self.schedule.dropped["not_tracked"] += 1
             return
         job = PairInput(self.reference.pair, pair, lh, lt, rt,
@@ -863,13 +868,17 @@ def _health_warnings(session: Session, job: PairInput, left_px, right_px, result
 
 # ---------------------------------------------------------------------- adapters to the core
 
+def _matching_settings(params):
+    from stereo_dic.core.tracking.tracker import TrackerSettings
+    return TrackerSettings(subset_size=params["matching.subset_size"],
+                           shape_function=params["matching.shape_function"],
+                           zncc_min=params["matching.zncc_min"])
+
+
 def _match(left_image, right_image, left_px, rig, params):
     from stereo_dic.core.stereo.stereo_matching import match_stereo
-    from stereo_dic.core.tracking.tracker import TrackerSettings
-    settings = TrackerSettings(subset_size=params["matching.subset_size"],
-                               shape_function=params["matching.shape_function"],
-                               zncc_min=params["matching.zncc_min"])
-    return match_stereo(left_image, right_image, left_px, rig, settings=settings,
+    return match_stereo(left_image, right_image, left_px, rig,
+                        settings=_matching_settings(params),
                         max_epipolar_px=params["matching.max_epipolar_px"])
 
 

@@ -205,6 +205,7 @@ class TrackerNode(DicNode):
         # worker thread: the session it tracks with
         self._session: Session | None = None
 
+        self.warm_up(self.settings(), given_points=self.camera == "right")
         cam = self.camera
         self.add_input(f"{cam}/image_raw", Image, self.on_image, IMAGE_QOS, adaptive=True)
         self.add_output(f"{cam}/dic/track", PointCloud2, RESULT_QOS)
