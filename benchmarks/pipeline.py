@@ -5,8 +5,10 @@ synthetic bag of the same scene (the long bag's first pairs ARE the short bag); 
 of the two wall times divided by the difference in pairs cancels start-up, imports, numba
 cache loading and the reference pair (stereo match), so what is left is the cost of one more
 pair. Cases: 1224x1024 with ~2,000 points per camera (grid step 25) and 2448x2048 with
-~10,000. Runs alternate short, long, short, long ... (``--repeats`` pairs); the median of the
-per-repeat rates is the figure, with the load average beside it.
+~10,000. Runs alternate short, long, short, long ... (``--repeats`` pairs). The figure is
+the extra pairs over the difference of the median long and the median short wall time (one
+slow run of either kind does not move it); the median of the per-repeat rates, whose spread
+shows how noisy the machine was, and the load average are printed beside it.
 
 Per stage (DERIVED, one profiled in-process run of the long bag): wall and CPU time per pair
 of every node's input callbacks (left tracker, right tracker, stereo node, strain node) and
@@ -16,7 +18,7 @@ than the wall-clock figure; they show where the time goes, not how fast it is.
 
 The live graph (``stereo-dic run``) has its own benchmark, benchmarks/live.py.
 
-    .venv/bin/python benchmarks/pipeline.py [--quick] [--case WxH] [--repeats 3] [--no-profile]
+    .venv/bin/python benchmarks/pipeline.py [--quick] [--case WxH] [--repeats 5] [--no-profile]
 
 ``--quick``: only 1224x1024. Bags are rendered once into ``--bag-dir`` (default
 benchmarks/.bags, git-ignored) and reused. Prints a table and writes
@@ -80,14 +82,19 @@ class Case:
         return f"{self.width}x{self.height}"
 
 
-CASES = [Case(1224, 1024, 2000, short=11, long=41), Case(2448, 2048, 10000, short=6, long=21)]
-SCENE = "plate-v2"  # part of the cached bags' names: change it when make_bag changes
+# The long bags are long enough that the run-to-run jitter of start-up and of the reference
+# pair's match (about +-1 s here) moves the steady-state figure by less than 10 %.
+CASES = [Case(1224, 1024, 2000, short=11, long=101), Case(2448, 2048, 10000, short=6, long=46)]
+SCENE = "plate-v3"  # part of the cached bags' names: change it when make_bag changes
+TURN = 40  # pairs out before the plate moves back
 
 
 def make_bag(path: Path, width: int, height: int, frames: int) -> None:
-    """The plate of the node tests moving ~0.5 px and stretching 0.01 % per pair."""
+    """The plate of the node tests moving ~0.5 px and stretching 0.01 % per pair, out for
+    ``TURN`` pairs and back (a long bag stays in the field of view)."""
     from nodes_scene import PlateMotion, make_stereo_bag
-    motions = [PlateMotion((5e-5 * k, 2.5e-5 * k, 1e-4 * k), 1e-4 * k) for k in range(frames)]
+    steps = [TURN - abs(k % (2 * TURN) - TURN) for k in range(frames)]
+    motions = [PlateMotion((5e-5 * k, 2.5e-5 * k, 1e-4 * k), 1e-4 * k) for k in steps]
     make_stereo_bag(path, motions, width=width, height=height, samples=1, field_width=0.13)
 
 
@@ -160,7 +167,11 @@ def steady_state(case: Case, short_bag: Path, long_bag: Path, params: Path, tmp:
                      "pairs_per_s": extra / (long_["wall_s"] - short["wall_s"]),
                      "cpu_ms_per_pair": 1e3 * (long_["cpu_s"] - short["cpu_s"]) / extra})
     rates = sorted(r["pairs_per_s"] for r in runs)
+    long_s = statistics.median(r["long"]["wall_s"] for r in runs)
+    short_s = statistics.median(r["short"]["wall_s"] for r in runs)
     return {"short_pairs": case.short, "long_pairs": case.long, "runs": runs,
+            "median_short_s": short_s, "median_long_s": long_s,
+            "pairs_per_s": (case.long - case.short) / (long_s - short_s),
             "pairs_per_s_median": statistics.median(rates), "pairs_per_s_min": rates[0],
             "pairs_per_s_max": rates[-1],
             "cpu_ms_per_pair_median": statistics.median(r["cpu_ms_per_pair"] for r in runs),
@@ -169,31 +180,57 @@ def steady_state(case: Case, short_bag: Path, long_bag: Path, params: Path, tmp:
 
 # ------------------------------------------------------------------ per stage (derived)
 
+# the worker jobs of the reference pair (set-up, left out of the per-pair figures)
+REFERENCE_JOBS = ("reference", "matching the reference pair")
+
+
 def profile_case(bag: Path, params: Path, out: Path) -> dict:
-    """One in-process run under cProfile with every node callback and the results writer
-    timed (wall and process CPU) per message stamp; the reference pair is left out."""
+    """One in-process run under cProfile with every node callback, every node's worker job
+    (the tracking, matching and triangulation run there, on the node's thread) and the results
+    writer timed, wall and CPU of the thread that ran it; the reference pair is left out.
+    cProfile sees the main thread only: its function list leaves out the worker threads."""
     import cProfile
     import pstats
 
     from stereo_dic.nodes import offline
+    from stereo_dic.nodes.worker import Worker
     from stereo_dic.ros.image import stamp_to_ns
     wall: dict[str, dict[int, float]] = {}
     cpu: dict[str, dict[int, float]] = {}
+    jobs: dict[str, list[float]] = {}  # "<node>: <job>" -> [wall, cpu, count]
 
     def timed(stage: str, fn):
         def call(*args):
             msg = args[-1]
             header = getattr(msg, "header", msg)  # a std_msgs/Header (track request) itself
             stamp = stamp_to_ns(header.stamp) if hasattr(header, "stamp") else -1
-            t0, c0 = time.perf_counter(), time.process_time()
+            t0, c0 = time.perf_counter(), time.thread_time()
             try:
                 return fn(*args)
             finally:
                 w = wall.setdefault(stage, {})
                 c = cpu.setdefault(stage, {})
                 w[stamp] = w.get(stamp, 0.0) + time.perf_counter() - t0
-                c[stamp] = c.get(stamp, 0.0) + time.process_time() - c0
+                c[stamp] = c.get(stamp, 0.0) + time.thread_time() - c0
         return call
+
+    original_submit = Worker.submit
+
+    def submit(self, what, work, *args, **kwargs):
+        key = f"{self._node.get_name()}: {what}"
+
+        def timed_work():
+            t0, c0 = time.perf_counter(), time.thread_time()
+            try:
+                return work()
+            finally:
+                total = jobs.setdefault(key, [0.0, 0.0, 0])
+                total[0] += time.perf_counter() - t0
+                total[1] += time.thread_time() - c0
+                total[2] += 1
+        return original_submit(self, what, timed_work, *args, **kwargs)
+
+    Worker.submit = submit
 
     original_attach = offline.LocalBus.attach
 
@@ -222,10 +259,15 @@ def profile_case(bag: Path, params: Path, out: Path) -> dict:
               for name, per in wall.items()}
     ref = {name: {"wall_s": per.get(stamps[0], 0.0), "cpu_s": cpu[name].get(stamps[0], 0.0)}
            for name, per in wall.items()} if stamps else {}
+    pairs = max(len(result.frames) - 1, 1)
+    worker_jobs = {key: {"wall_ms": 1e3 * w / pairs, "cpu_ms": 1e3 * c / pairs, "jobs": k}
+                   for key, (w, c, k) in sorted(jobs.items())
+                   if not key.endswith(REFERENCE_JOBS)}
     stats = pstats.Stats(profiler)
     top = sorted(((fn, v) for fn, v in stats.stats.items()), key=lambda x: -x[1][3])[:30]
     return {"pairs": len(result.frames), "total_wall_s": total_wall, "total_cpu_s": total_cpu,
-            "stages_per_pair": stages, "reference_pair": ref,
+            "stages_per_pair": stages, "worker_jobs_per_pair": worker_jobs,
+            "reference_pair": ref,
             "top_cumulative_s": [{"function": f"{Path(f[0]).name}:{f[1]}({f[2]})",
                                   "calls": v[1], "tottime_s": round(v[2], 4),
                                   "cumtime_s": round(v[3], 4)} for f, v in top],
@@ -238,7 +280,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="only 1224x1024 / 2,000 points")
     ap.add_argument("--case", action="append", choices=[c.size for c in CASES],
                     help="run only this case (repeatable)")
-    ap.add_argument("--repeats", type=int, default=3, help="short/long pairs of runs")
+    ap.add_argument("--repeats", type=int, default=5, help="short/long pairs of runs")
     ap.add_argument("--no-profile", action="store_true", help="skip the profiled run")
     ap.add_argument("--bag-dir", type=Path, default=REPO / "benchmarks" / ".bags")
     ap.add_argument("--profile-child", nargs=3, metavar=("BAG", "PARAMS", "OUT"),
@@ -293,8 +335,10 @@ def _merged(rows: list[dict]) -> list[dict]:
 def _print_row(row: dict) -> None:
     st = row["steady"]
     print(f"\n{row['size']}, {row['points_per_camera']} points per camera (step {row['step']}):"
-          f" `stereo-dic process` steady state {st['pairs_per_s_median']:.1f} pairs/s wall "
-          f"clock (median of {len(st['runs'])}; {st['pairs_per_s_min']:.1f} - "
+          f" `stereo-dic process` steady state {st['pairs_per_s']:.1f} pairs/s wall clock "
+          f"({st['long_pairs'] - st['short_pairs']} pairs / (median {st['median_long_s']:.2f} s"
+          f" - median {st['median_short_s']:.2f} s); per-repeat rates: median "
+          f"{st['pairs_per_s_median']:.1f}, {st['pairs_per_s_min']:.1f} - "
           f"{st['pairs_per_s_max']:.1f}), {st['cpu_ms_per_pair_median']:.0f} ms CPU per pair, "
           f"peak RSS {st['peak_rss_mb']:.0f} MB")
     for r in st["runs"]:
@@ -306,10 +350,11 @@ def _print_row(row: dict) -> None:
         print(f"  per stage, DERIVED from one profiled run of {prof['pairs']} pairs "
               f"({prof['total_wall_s']:.1f} s wall under the profiler), ms per pair after "
               "the reference pair:")
-        for name, v in sorted(prof["stages_per_pair"].items(), key=lambda kv: -kv[1]["wall_ms"]):
-            print(f"    {name:>16}: wall {v['wall_ms']:6.1f}  CPU {v['cpu_ms']:6.1f}")
-        staged = sum(v["wall_ms"] for v in prof["stages_per_pair"].values())
-        print(f"    {'(sum)':>16}: wall {staged:6.1f}")
+        rows = [(f"{name} callbacks", v) for name, v in prof["stages_per_pair"].items()]
+        rows += list(prof.get("worker_jobs_per_pair", {}).items())
+        for name, v in sorted(rows, key=lambda kv: -kv[1]["cpu_ms"]):
+            print(f"    {name:>44}: wall {v['wall_ms']:6.1f}  CPU {v['cpu_ms']:6.1f}")
+        print(f"    {'(sum of CPU)':>44}: {sum(v['cpu_ms'] for _, v in rows):6.1f}")
 
 
 if __name__ == "__main__":
