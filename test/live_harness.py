@@ -40,20 +40,14 @@ class Received:
     diagnostics: dict[str, dict[str, str]] = field(default_factory=dict)  # node -> values
 
 
-_CACHE_WARM = False
-
-
 def warm_kernel_cache() -> None:
     """Compile the default tracker and stereo-matching kernels into numba's on-disk cache
-    (``NUMBA_CACHE_DIR``, inherited by the graph's processes), once per test process."""
-    global _CACHE_WARM
-    if _CACHE_WARM:
-        return
+    (``NUMBA_CACHE_DIR``, inherited by the graph's processes); once per test process, as
+    ``warm_up`` does each warm-up once."""
     from stereo_dic.core.tracking.tracker import TrackerSettings
     from stereo_dic.core.tracking.warmup import warm_up
     warm_up(TrackerSettings(), given_points=True)
     warm_up(TrackerSettings(shape_function="quadratic"), given_points=True)
-    _CACHE_WARM = True
 
 
 class Watcher:

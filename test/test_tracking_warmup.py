@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stereo_dic.core.tracking import grid, icgn, interpolation, seeding
+from stereo_dic.core.tracking import grid, icgn, interpolation, seeding, warmup
 from stereo_dic.core.tracking.tracker import Tracker, TrackerSettings
 from stereo_dic.core.tracking.warmup import speckle_pair, warm_up
 from stereo_dic.synthetic.speckle import SpecklePattern, render_speckle
@@ -34,7 +34,15 @@ def test_the_speckle_pair_is_shifted_as_said(dtype):
     np.testing.assert_allclose(np.median(r.v[r.valid]), 0.3, atol=0.02)
 
 
+def test_a_warm_up_runs_once_per_process():
+    settings = TrackerSettings(subset_size=19)
+    warmup._WARMED.discard((settings, warmup.CAMERA_DTYPES, False))
+    assert warm_up(settings) > 0
+    assert warm_up(settings) == 0.0
+
+
 def test_after_the_warm_up_a_real_stream_compiles_nothing():
+    warmup._WARMED.clear()  # run it here, whatever ran before in this process
     for settings in (TrackerSettings(), TrackerSettings(shape_function="quadratic")):
         assert warm_up(settings, given_points=True) > 0
     before = _signatures()

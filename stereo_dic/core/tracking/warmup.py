@@ -2,10 +2,11 @@
 
 numba compiles a kernel at its first call for the argument types of that call, and compiling
 holds the GIL. In a live node the first call comes with the first reference image, so without
-a warm-up the node's executor thread stalls for the compile (about 15 s on a fresh install,
-a few seconds when only some signatures are cached): the camera subscriptions overflow, images
+a warm-up the node's executor thread stalls for the compile (15-25 s on a fresh install, a
+few seconds when only some signatures are cached): the camera subscriptions overflow, images
 are lost and the stereo node gives up the first pairs. A node therefore calls ``warm_up``
-before it subscribes; with a warm cache it costs a fraction of a second.
+before it subscribes; with a warm cache it costs a fraction of a second, and nothing for
+settings this process has already warmed (an offline graph, composed nodes, the tests).
 
 The warm-up runs the public ``Tracker`` path itself (``set_reference`` then ``track``, with and
 without points and initial guesses, as the tracker nodes and the stereo matching call it) on a
@@ -23,14 +24,15 @@ from stereo_dic.core.tracking.tracker import Tracker, TrackerSettings
 
 #: the image types a camera delivers (mono8, mono16; colour is converted to mono8)
 CAMERA_DTYPES: tuple[type, ...] = (np.uint8, np.uint16)
+_WARMED: set[tuple] = set()  # (settings, dtypes, given_points) warmed in this process
 
 
 def speckle_pair(size: int, dtype: type = np.uint8, *, shift: float = 0.3,
                  seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """A small speckle image (low-pass filtered noise) and the same pattern shifted by
-    ``shift`` px in x and y, exactly: both are made in the Fourier domain, where a periodic
-    pattern shifts without interpolation (numpy only: the synthetic renderer has kernels of
-    its own to compile)."""
+    """A small speckle image of integer ``dtype`` (low-pass filtered noise) and the same
+    pattern shifted by ``shift`` px in x and y, exactly: both are made in the Fourier domain,
+    where a periodic pattern shifts without interpolation (numpy only: the synthetic renderer
+    has kernels of its own to compile)."""
     rng = np.random.default_rng(seed)
     k = np.fft.fftfreq(size)
     kx, ky = np.meshgrid(k, k)
@@ -40,17 +42,20 @@ def speckle_pair(size: int, dtype: type = np.uint8, *, shift: float = 0.3,
     turn = np.exp(-2j * np.pi * shift * (kx + ky))
     images = [np.fft.ifft2(spectrum).real, np.fft.ifft2(spectrum * turn).real]
     lo, hi = images[0].min(), images[0].max()
-    top = float(np.iinfo(dtype).max) * 0.8 if np.issubdtype(dtype, np.integer) else 1.0
-    return tuple((10 + (img - lo) / (hi - lo) * top).clip(0, top + 10).astype(dtype)
-                 for img in images)
+    top = 0.8 * float(np.iinfo(dtype).max)
+    return tuple((10 + (img - lo) / (hi - lo) * top).astype(dtype) for img in images)
 
 
 def warm_up(settings: TrackerSettings, *, dtypes: Iterable[type] = CAMERA_DTYPES,
             given_points: bool = False) -> float:
-    """Run ``settings``' tracker once per image type on a synthetic pair; returns the seconds.
+    """Run ``settings``' tracker once per image type on a synthetic pair; returns the seconds
+    (0 when this process has run the same warm-up already: compiled kernels stay compiled).
 
     ``given_points``: also the path of a tracker handed points, a grid shape and initial warps
     (the right camera's seeds, the stereo matching) besides its own grid."""
+    key = (settings, tuple(dtypes), given_points)
+    if key in _WARMED:
+        return 0.0
     t0 = time.perf_counter()
     s = settings
     size = max(96, 5 * s.subset_size + 2 * s.target_margin)
@@ -66,4 +71,5 @@ def warm_up(settings: TrackerSettings, *, dtypes: Iterable[type] = CAMERA_DTYPES
             tracker = Tracker(s)
             tracker.set_reference(reference, points, grid_shape=shape, initial_guess=guess)
             tracker.track(moved)
+    _WARMED.add(key)
     return time.perf_counter() - t0
