@@ -94,3 +94,41 @@ def test_reset_reference_restarts_the_chain(bag):
         from stereo_dic.nodes import clouds
         a, _ = clouds.read(last, ("dz",))
         assert np.nanmax(np.abs(a["dz"])) < 1e-6  # the new reference frame itself
+
+
+def _with_focal(info: CameraInfo, fx: float) -> CameraInfo:
+    changed = CameraInfo(header=info.header, height=info.height, width=info.width,
+                         distortion_model=info.distortion_model, d=info.d, k=info.k,
+                         r=info.r, p=info.p)
+    changed.k[0] = fx
+    return changed
+
+
+def test_camera_info_repeated_changed_and_changed_after_the_reference(bag):
+    """A repeated camera_info keeps the rig as it is; a changed one before the reference
+    replaces it; one changed after the reference is refused until the next reference."""
+    msgs = list(read_messages(bag))
+    infos = {t: m for t, _, m in msgs if t.endswith("camera_info")}
+    left_info, right_info = infos["/stereo/left/camera_info"], infos["/stereo/right/camera_info"]
+    with OfflineGraph(graph.stereo_graph()) as g:
+        stereo = g.node("stereo_node")
+        g.deliver("/stereo/left/camera_info", left_info)
+        g.deliver("/stereo/right/camera_info", right_info)
+        first = stereo.rig
+        g.deliver("/stereo/right/camera_info", right_info)
+        assert stereo.rig is first  # the same camera: not rebuilt
+        fx = float(right_info.k[0])
+        g.deliver("/stereo/right/camera_info", _with_focal(right_info, 1.01 * fx))
+        assert stereo.rig is not first and stereo.rig.right.K[0, 0] == pytest.approx(1.01 * fx)
+        g.deliver("/stereo/right/camera_info", right_info)  # back to the bag's own
+        assert stereo.rig.right.K[0, 0] == pytest.approx(fx)
+        points = []
+        g.bus.listeners.append(lambda t, m: points.append(m) if t == "/stereo/dic/points"
+                               else None)
+        for topic, _, msg in msgs:
+            if topic.endswith("image_raw"):
+                g.deliver(topic, msg)
+        in_use = stereo.rig
+        g.deliver("/stereo/right/camera_info", _with_focal(right_info, 1.02 * fx))
+        assert stereo.rig is in_use and stereo.rig.right.K[0, 0] == pytest.approx(fx)
+        assert len(points) == 3

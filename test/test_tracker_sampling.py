@@ -85,6 +85,21 @@ def test_bspline_sampler_reproduces_the_image_at_the_pixels():
     np.testing.assert_allclose(got, img[25, 10:31], atol=2e-3)
 
 
+def test_bspline_coefficients_of_a_region_are_those_of_the_whole_image():
+    """The prefilter's margin covers its reach: inside the requested region the coefficients
+    are the whole image's, and the interpolant still passes through the pixels at the image
+    border (mirror boundary)."""
+    rng = np.random.default_rng(4)
+    img = (rng.random((120, 160)) * 255).astype(np.uint8)
+    whole = prepare_image(img)
+    part = prepare_image(img, region=(40, 30, 100, 90))
+    inner = part.coef[30 - part.y0:90 - part.y0, 40 - part.x0:100 - part.x0]
+    np.testing.assert_allclose(inner, whole.coef[30:90, 40:100], rtol=0, atol=1e-4)
+    xs = np.arange(1.0, 21.0)
+    got = _sample(whole.coef, xs, np.full(20, 1.0), INTERP_CODE["bspline"])
+    np.testing.assert_allclose(got, img[1, 1:21], atol=2e-3)
+
+
 def test_affine_update_matches_the_general_composition():
     rng = np.random.default_rng(3)
     m6 = np.empty((5, 6, 6))

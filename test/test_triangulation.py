@@ -63,6 +63,30 @@ def test_refinement_beats_dlt_and_matches_noise_level():
     assert np.sqrt(np.mean((xyz - pts) ** 2)) < 2e-5
 
 
+def test_rays_that_meet_behind_the_cameras_or_never_are_nan():
+    """Pixels of points behind both cameras (their rays, extended backwards, meet there), and
+    the same pixels in both cameras of a rig without a baseline (parallel rays), give NaN;
+    the points in front next to them are exact."""
+    K = np.array([[4000.0, 0, 612], [0, 4010.0, 500], [0, 0, 1]])
+    camera = CameraModel(K, np.zeros(5), 1224, 1024)
+    rig = StereoRig.from_extrinsics(camera, camera, np.eye(3), [-0.17, 0.0, 0.0])
+
+    def pixels(cam, X):  # ideal projection, also of points behind the camera
+        x = (X @ cam.R.T + cam.t) @ K.T
+        return x[:, :2] / x[:, 2:]
+
+    pts = _plate(4)
+    pts[:5] *= -1.0  # z = -0.5: behind both cameras
+    xyz, err = triangulate(rig, pixels(rig.left, pts), pixels(rig.right, pts), undistorted=True)
+    assert np.isnan(xyz[:5]).all() and np.isnan(err[:5]).all()
+    np.testing.assert_allclose(xyz[5:], pts[5:], atol=1e-9)
+    assert err[5:].max() < 1e-6
+    no_baseline = StereoRig.from_extrinsics(camera, camera, np.eye(3), [0.0, 0.0, 0.0])
+    same = pixels(rig.left, _plate(4))
+    xyz, err = triangulate(no_baseline, same, same, undistorted=True)
+    assert np.isnan(xyz).all() and np.isnan(err).all()
+
+
 def test_nan_in_nan_out_and_shape_errors():
     rig = _rig()
     pts = _plate(5)

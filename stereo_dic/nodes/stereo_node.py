@@ -177,7 +177,7 @@ def parameter_specs() -> list[ParamSpec]:
                   "are invalid", 0.0, 1e3),
         ParamSpec("image_statistics_every", 5, "compute image sharpness and brightness (for "
                   "the defocus and lighting warnings) every n-th pair, reusing them in "
-                  "between (about 50 ms per 1 Mpx pair); 0 = never", 0, 10000),
+                  "between (about 20 ms per 1 Mpx pair); 0 = never", 0, 10000),
         *_pace_specs(),
         *_health_specs(),
         *_matching_specs(),
@@ -322,10 +322,13 @@ class StereoNode(DicNode):
         tile_count = self.params["tile_count"]
         self.rig = None
         self._infos: dict[str, CameraInfo] = {}
+        self._info_keys: dict[str, tuple] = {}  # of the infos self.rig was built from
         if self.params["calibration_dir"]:
             from stereo_dic.ros.camera_info import load_calibration_dir
             self.rig = load_calibration_dir(self.params["calibration_dir"])
         self.warm_up(_matching_settings(self.params), given_points=True)
+        from stereo_dic.core.stereo.triangulation import warm_up as warm_up_triangulation
+        warm_up_triangulation()
         # executor thread
         self.images: dict[str, OrderedDict[int, Image]] = {s: OrderedDict() for s in SIDES}
         self.reference: Reference | None = None
@@ -415,12 +418,17 @@ class StereoNode(DicNode):
     def on_camera_info(self, side: str, msg: CameraInfo) -> None:
         if self.params["calibration_dir"]:
             return  # a calibration given by parameter wins over the topics
-        from stereo_dic.ros.camera_info import rig_from_camera_infos, validate_camera_info
-        validate_camera_info(msg, source=f"{side}/camera_info")
+        from stereo_dic.ros import camera_info as infos
+        key = infos.calibration_key(msg)
+        if self.rig is not None and self._info_keys.get(side) == key:
+            self._infos[side] = msg
+            self._advance()
+            return  # the same camera again (a driver sends it with every image)
+        infos.validate_camera_info(msg, source=f"{side}/camera_info")
         self._infos[side] = msg
         if len(self._infos) < 2:
             return
-        rig = rig_from_camera_infos(self._infos["left"], self._infos["right"])
+        rig = infos.rig_from_camera_infos(self._infos["left"], self._infos["right"])
         if self.rig is not None and not same_rig(rig, self.rig):
             if self.reference is not None:
                 self.get_logger().warning("camera_info changed after the reference was set; "
@@ -428,6 +436,7 @@ class StereoNode(DicNode):
                                           "reference", throttle_duration_sec=5.0)
                 return
         self.rig = rig
+        self._info_keys = {k: infos.calibration_key(m) for k, m in self._infos.items()}
         self._advance()
 
     def on_left_reference(self, msg: PointCloud2) -> None:

@@ -49,6 +49,15 @@ def record_from_camera_info(info: CameraInfo, camera_name: str = "") -> CameraRe
                         info.distortion_model, list(info.r), list(info.p), camera_name)
 
 
+def calibration_key(info: CameraInfo) -> tuple:
+    """What a CameraInfo says about its camera (not the header): equal keys, equal cameras.
+    A driver repeats the same CameraInfo with every image; comparing keys skips re-checking
+    and rebuilding the rig for each (~1 ms per pair)."""
+    return (int(info.width), int(info.height), info.distortion_model, tuple(info.d),
+            tuple(info.k), tuple(info.r), tuple(info.p), int(info.binning_x),
+            int(info.binning_y))
+
+
 def camera_info_from_model(cam: CameraModel, *, R_rect=None, P=None, stamp_ns: int = 0,
                            frame_id: str = "") -> CameraInfo:
     """CameraInfo of one camera; R defaults to identity and P to [K | 0] (a mono camera)."""

@@ -22,6 +22,7 @@ camera's rays). That flag latches until ``set_reference`` (the camera stays move
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -63,9 +64,24 @@ class ImageStats:
 
 
 def _gradient_magnitude(a: np.ndarray) -> np.ndarray:
-    gx = cv2.Sobel(a, cv2.CV_32F, 1, 0, ksize=3) / 8.0
-    gy = cv2.Sobel(a, cv2.CV_32F, 0, 1, ksize=3) / 8.0
-    return cv2.magnitude(gx, gy)  # np.hypot takes ~15x longer (10 ms for 1.25 MP)
+    # All in OpenCV, which releases the GIL (the trackers' threads keep running): a numpy
+    # "/ 8" over 1.25 MP holds it ~2 ms, np.hypot ~10 ms.
+    gx = cv2.Sobel(a, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(a, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    return cv2.magnitude(gx, gy)
+
+
+def _coarse_gradient_magnitude(f: np.ndarray) -> np.ndarray:
+    """|grad (G * f)| for the Gaussian G of sigma _SHARPNESS_SIGMA, on every second pixel (the
+    blurred image has nothing finer to lose) and in grey levels per full-resolution pixel:
+    pyrDown's binomial kernel has a variance of 1 px^2, the rest of the blur is done at half
+    resolution. A quarter of the pixels: this was half the cost of the statistics."""
+    half = cv2.pyrDown(f)
+    rest = math.sqrt(_SHARPNESS_SIGMA ** 2 - 1.0) / 2.0
+    blurred = cv2.GaussianBlur(half, (0, 0), rest)
+    gx = cv2.Sobel(blurred, cv2.CV_32F, 1, 0, ksize=3, scale=0.0625)
+    gy = cv2.Sobel(blurred, cv2.CV_32F, 0, 1, ksize=3, scale=0.0625)
+    return cv2.magnitude(gx, gy)
 
 
 def image_statistics(image: np.ndarray, *, points=None, window: int = 21) -> ImageStats:
@@ -83,9 +99,9 @@ def image_statistics(image: np.ndarray, *, points=None, window: int = 21) -> Ima
                          f"shape {img.shape}")
     f = img.astype(np.float32)
     fine = _gradient_magnitude(f)
-    coarse = _gradient_magnitude(cv2.GaussianBlur(f, (0, 0), _SHARPNESS_SIGMA))
+    coarse = _coarse_gradient_magnitude(f)
     if points is None:
-        g, gc = float(fine[2:-2, 2:-2].mean()), float(coarse[2:-2, 2:-2].mean())
+        g, gc = float(fine[2:-2, 2:-2].mean()), float(coarse[1:-1, 1:-1].mean())
         rows = np.array_split(np.arange(f.shape[0]), _TILES)
         cols = np.array_split(np.arange(f.shape[1]), _TILES)
         tiles = tuple(float(f[r[0]:r[-1] + 1, c[0]:c[-1] + 1].mean()) for r in rows
@@ -98,13 +114,15 @@ def image_statistics(image: np.ndarray, *, points=None, window: int = 21) -> Ima
     if not ok.any():
         raise InputError("image_statistics: no point lies inside the image")
 
-    def sampled(a: np.ndarray) -> np.ndarray:
-        box = cv2.boxFilter(a, cv2.CV_32F, (window, window), borderType=cv2.BORDER_REPLICATE)
+    def sampled(a: np.ndarray, at: np.ndarray, side: int) -> np.ndarray:
+        box = cv2.boxFilter(a, cv2.CV_32F, (side, side), borderType=cv2.BORDER_REPLICATE)
         out = np.full(len(pts), np.nan)
-        out[ok] = box[c[ok, 1], c[ok, 0]]
+        out[ok] = box[at[ok, 1], at[ok, 0]]
         return out
 
-    means, g, gc = sampled(f), sampled(fine), sampled(coarse)
+    half = np.minimum(c // 2, np.array(coarse.shape[::-1]) - 1)  # the coarse map's pixels
+    means, g = sampled(f, c, window), sampled(fine, c, window)
+    gc = sampled(coarse, half, (window // 2) | 1)
     g_mean, gc_mean = float(np.nanmean(g)), float(np.nanmean(gc))
     return ImageStats(float(np.nanmean(means)), g_mean,
                       g_mean / gc_mean if gc_mean > 0 else float("nan"), (), means)

@@ -1,22 +1,24 @@
 """Triangulation of stereo pairs, the specimen frame and 3D displacement.
 
-Everything here is vectorised over the N points (no Python loop per point) and NaN-safe: a
-point with a NaN coordinate in either image comes out as NaN. 3D points are metres in the
-left optical frame; the ``specimen`` frame of ../shared/INTERFACE.md is a rigid transform
-applied at the end (``specimen_frame`` / ``to_frame``).
+Everything here works on all N points at once (numpy expressions; the triangulation itself
+is one compiled loop over the points) and is NaN-safe: a point with a NaN coordinate in either
+image comes out as NaN. 3D points are metres in the left optical frame; the ``specimen``
+frame of ../shared/INTERFACE.md is a rigid transform applied at the end (``specimen_frame`` /
+``to_frame``).
 
 Triangulation is the linear DLT on normalised (undistorted) coordinates, refined by a few
 Gauss-Newton steps on the reprojection error in ideal pixels of both cameras. That is the
 maximum-likelihood two-view estimate under isotropic pixel noise, like Hartley-Sturm's optimal
-method, but written as a batched 3x3 solve so it stays one numpy expression for all points.
+method, with a 3 x 3 solve per point.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from stereo_dic.core.stereo.camera import StereoRig
+from stereo_dic.core.stereo.camera import CameraModel, StereoRig
 from stereo_dic.errors import InputError
 
 OUTPUT_FRAMES = ("specimen", "left_camera_optical_frame")
@@ -60,91 +62,136 @@ def _ideal_pixels(camera, normalised: np.ndarray) -> np.ndarray:
     return normalised @ camera.K[:2, :2].T + camera.K[:2, 2]
 
 
-def _solve3(H: np.ndarray, g: np.ndarray, min_det: float = 0.0) -> np.ndarray:
-    """Batched symmetric 3 x 3 solves H x = g (H (N, 3, 3), g (N, 3)) by the adjugate, in
-    plain vector arithmetic (several times faster than np.linalg.solve on small matrices);
-    NaN where |det H| <= ``min_det``."""
-    a, b, c = H[:, 0, 0], H[:, 0, 1], H[:, 0, 2]
-    d, e, f = H[:, 1, 1], H[:, 1, 2], H[:, 2, 2]
+@njit(cache=True, nogil=True)
+def _solve3_into(H, g, x, min_det):
+    """x = H^-1 g for one symmetric 3 x 3 H by the adjugate; False if |det H| <= min_det."""
+    a, b, c = H[0, 0], H[0, 1], H[0, 2]
+    d, e, f = H[1, 1], H[1, 2], H[2, 2]
     A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
     D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
     det = a * A + b * B + c * C
-    with np.errstate(all="ignore"):
-        inv = np.where(np.abs(det) > min_det, 1.0 / det, np.nan)
-        x = np.empty_like(g)
-        x[:, 0] = (A * g[:, 0] + B * g[:, 1] + C * g[:, 2]) * inv
-        x[:, 1] = (B * g[:, 0] + D * g[:, 1] + E * g[:, 2]) * inv
-        x[:, 2] = (C * g[:, 0] + E * g[:, 1] + F * g[:, 2]) * inv
-    return x
+    if not abs(det) > min_det:
+        return False
+    inv = 1.0 / det
+    x[0] = (A * g[0] + B * g[1] + C * g[2]) * inv
+    x[1] = (B * g[0] + D * g[1] + E * g[2]) * inv
+    x[2] = (C * g[0] + E * g[1] + F * g[2]) * inv
+    return True
 
 
-def _normal_equations(J: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """J^T J (N, 3, 3) and J^T r (N, 3) of row blocks J (N, K, 3), r (N, K) (the six
-    distinct products summed column by column: ~2x faster than einsum here)."""
-    cols = [J[:, :, i] for i in range(3)]
-    H = np.empty((J.shape[0], 3, 3))
-    for i in range(3):
-        for j in range(i, 3):
-            H[:, i, j] = H[:, j, i] = np.sum(cols[i] * cols[j], axis=1)
-    g = np.column_stack([np.sum(c * r, axis=1) for c in cols])
-    return H, g
+@njit(cache=True, nogil=True)
+def _normal_equations_into(J, e, H, g):
+    """H = J^T J and g = J^T e over the first three columns of the 4-row J."""
+    for a in range(3):
+        g[a] = 0.0
+        for b in range(3):
+            s = 0.0
+            for r in range(4):
+                s += J[r, a] * J[r, b]
+            H[a, b] = s
+        for r in range(4):
+            g[a] += J[r, a] * e[r]
 
 
-def _dlt(nl: np.ndarray, nr: np.ndarray, R: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """Linear triangulation with P_left = [I|0], P_right = [R|T] in normalised coordinates.
-
-    The inhomogeneous form (X_h = (X, 1)) solved by batched 3 x 3 normal equations: the same
-    estimate as the SVD form for points at finite distance, and ~10 times faster than a
-    batched SVD; the Gauss-Newton refinement makes the final result optimal anyway.
-    """
-    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
-    P2 = np.hstack([R, T.reshape(3, 1)])
-    A = np.stack([
-        nl[:, :1] * P1[2] - P1[0], nl[:, 1:] * P1[2] - P1[1],
-        nr[:, :1] * P2[2] - P2[0], nr[:, 1:] * P2[2] - P2[1],
-    ], axis=1)
-    MtM, Mtb = _normal_equations(A[:, :, :3], -A[:, :, 3])
-    return _solve3(MtM, Mtb, min_det=1e-30)
-
-
-def _project_with_jacobian(X: np.ndarray, K: np.ndarray):
-    """Ideal pixels of camera-frame points and d(pixel)/dX, both batched (the 2 x 3 Jacobian
-    K2 [[1/z, 0, -x/z], [0, 1/z, -y/z]] written out entry by entry, x, y normalised)."""
-    inv_z = 1.0 / X[:, 2]
-    nx, ny = X[:, 0] * inv_z, X[:, 1] * inv_z
+@njit(cache=True, nogil=True)
+def _project_into(X, K, q, J):
+    """Ideal pixel q (2,) of the camera-frame point X and d(pixel)/dX into J (2, 3): K2
+    [[1/z, 0, -x/z], [0, 1/z, -y/z]] written out entry by entry, x, y normalised."""
+    inv_z = 1.0 / X[2]
+    nx, ny = X[0] * inv_z, X[1] * inv_z
     fx, skew, fy = K[0, 0], K[0, 1], K[1, 1]
-    q = np.column_stack([fx * nx + skew * ny + K[0, 2], fy * ny + K[1, 2]])
-    J = np.empty((len(X), 2, 3))
-    J[:, 0, 0] = fx * inv_z
-    J[:, 0, 1] = skew * inv_z
-    J[:, 0, 2] = -(fx * nx + skew * ny) * inv_z
-    J[:, 1, 0] = 0.0
-    J[:, 1, 1] = fy * inv_z
-    J[:, 1, 2] = -fy * ny * inv_z
-    return q, J
+    q[0] = fx * nx + skew * ny + K[0, 2]
+    q[1] = fy * ny + K[1, 2]
+    J[0, 0] = fx * inv_z
+    J[0, 1] = skew * inv_z
+    J[0, 2] = -(fx * nx + skew * ny) * inv_z
+    J[1, 0] = 0.0
+    J[1, 1] = fy * inv_z
+    J[1, 2] = -fy * ny * inv_z
 
 
-def _refine(X: np.ndarray, pl: np.ndarray, pr: np.ndarray, rig: StereoRig) -> np.ndarray:
-    """Gauss-Newton on the summed squared reprojection error of both cameras (ideal pixels)."""
-    R, T = rig.R, rig.T
-    Kl, Kr = rig.left.K, rig.right.K
-    for _ in range(_GN_STEPS):
-        ql, Jl = _project_with_jacobian(X, Kl)
-        qr, Jr = _project_with_jacobian(X @ R.T + T, Kr)
-        J = np.concatenate([Jl, Jr @ R], axis=1)  # (N, 4, 3)
-        r = np.concatenate([ql - pl, qr - pr], axis=1)  # (N, 4)
-        H, g = _normal_equations(J, r)
-        step = -_solve3(H, g)
-        X = X + step
-        if np.nanmax(np.abs(step), initial=0.0) < 1e-12:
-            break
-    return X
+@njit(cache=True, nogil=True)
+def _triangulate_points(nl, nr, R, T, Kl, Kr, steps, xyz, err):
+    """Per point: the linear DLT with P_left = [I|0], P_right = [R|T] (inhomogeneous form, a
+    3 x 3 normal-equation solve), then Gauss-Newton on the summed squared reprojection error
+    in ideal pixels of both cameras; ``err`` the RMS reprojection error over both cameras.
 
-
-def _reprojection_error(X, pl, pr, rig: StereoRig) -> np.ndarray:
-    ql, _ = _project_with_jacobian(X, rig.left.K)
-    qr, _ = _project_with_jacobian(X @ rig.R.T + rig.T, rig.right.K)
-    return np.sqrt(0.5 * (np.sum((ql - pl) ** 2, axis=1) + np.sum((qr - pr) ** 2, axis=1)))
+    A per-point loop: as numpy expressions over all points the same arithmetic took ~100
+    small array operations per pair (~5 ms for 2,000 points, holding the GIL).
+    Rows of ``xyz``/``err`` stay NaN where an input is NaN, the DLT is singular, or the point
+    lies behind a camera."""
+    A = np.empty((4, 4))
+    H = np.empty((3, 3))
+    g = np.empty(3)
+    X = np.empty(3)
+    Xr = np.empty(3)
+    step = np.empty(3)
+    q = np.empty(4)  # left then right ideal pixel
+    J = np.empty((4, 3))  # their Jacobian d(q)/dX
+    ql = np.empty(2)
+    qr = np.empty(2)
+    Jl = np.empty((2, 3))
+    Jr = np.empty((2, 3))
+    pix = np.empty(4)
+    e = np.empty(4)  # residuals of the current linear system
+    for i in range(nl.shape[0]):
+        xl, yl, xr, yr = nl[i, 0], nl[i, 1], nr[i, 0], nr[i, 1]
+        if not (np.isfinite(xl) and np.isfinite(yl) and np.isfinite(xr) and np.isfinite(yr)):
+            continue
+        pix[0] = Kl[0, 0] * xl + Kl[0, 1] * yl + Kl[0, 2]
+        pix[1] = Kl[1, 0] * xl + Kl[1, 1] * yl + Kl[1, 2]
+        pix[2] = Kr[0, 0] * xr + Kr[0, 1] * yr + Kr[0, 2]
+        pix[3] = Kr[1, 0] * xr + Kr[1, 1] * yr + Kr[1, 2]
+        # DLT rows n * P[2] - P[0..1]: left P = [I|0], right P = [R|T]
+        for k in range(4):
+            A[0, k] = (xl if k == 2 else 0.0) - (1.0 if k == 0 else 0.0)
+            A[1, k] = (yl if k == 2 else 0.0) - (1.0 if k == 1 else 0.0)
+        for k in range(3):
+            A[2, k] = xr * R[2, k] - R[0, k]
+            A[3, k] = yr * R[2, k] - R[1, k]
+        A[2, 3] = xr * T[2] - T[0]
+        A[3, 3] = yr * T[2] - T[1]
+        for r in range(4):
+            e[r] = -A[r, 3]
+        _normal_equations_into(A, e, H, g)
+        if not _solve3_into(H, g, X, 1e-30) or not X[2] > 0.0:
+            continue
+        ok = True
+        for _ in range(steps):
+            for a in range(3):
+                Xr[a] = R[a, 0] * X[0] + R[a, 1] * X[1] + R[a, 2] * X[2] + T[a]
+            _project_into(X, Kl, ql, Jl)
+            _project_into(Xr, Kr, qr, Jr)
+            for r in range(2):  # the right camera's rows chained through X_r = R X + T
+                q[r], q[2 + r] = ql[r], qr[r]
+                for b in range(3):
+                    J[r, b] = Jl[r, b]
+                    J[2 + r, b] = Jr[r, 0] * R[0, b] + Jr[r, 1] * R[1, b] + Jr[r, 2] * R[2, b]
+            for r in range(4):
+                e[r] = q[r] - pix[r]
+            _normal_equations_into(J, e, H, g)
+            if not _solve3_into(H, g, step, 0.0):
+                ok = False
+                break
+            biggest = 0.0
+            for a in range(3):
+                X[a] -= step[a]
+                biggest = max(biggest, abs(step[a]))
+            if biggest < 1e-12:
+                break
+        if not ok or not np.isfinite(X[0] + X[1] + X[2]):
+            continue
+        for a in range(3):
+            Xr[a] = R[a, 0] * X[0] + R[a, 1] * X[1] + R[a, 2] * X[2] + T[a]
+        if not (X[2] > 0.0 and Xr[2] > 0.0):
+            continue
+        _project_into(X, Kl, ql, Jl)
+        _project_into(Xr, Kr, qr, Jr)
+        e2 = 0.0
+        for r in range(2):
+            e2 += (ql[r] - pix[r]) ** 2 + (qr[r] - pix[2 + r]) ** 2
+        xyz[i, 0], xyz[i, 1], xyz[i, 2] = X[0], X[1], X[2]
+        err[i] = np.sqrt(0.5 * e2)
 
 
 def triangulate(rig: StereoRig, left_px, right_px, *,
@@ -161,6 +208,15 @@ def triangulate(rig: StereoRig, left_px, right_px, *,
                                    _normalised(rig.right, right_px, undistorted))
 
 
+def warm_up() -> None:
+    """Compile ``_triangulate_points`` (or load it from numba's cache) for the types every
+    caller passes, before a stream needs it (see ``core.tracking.warmup``)."""
+    camera = CameraModel(np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]]), np.zeros(5),
+                         100, 100)
+    rig = StereoRig.from_extrinsics(camera, camera, np.eye(3), np.array([-0.1, 0.0, 0.0]))
+    _triangulate_normalised(rig, np.full((1, 2), 0.1), np.full((1, 2), 0.1))
+
+
 def _triangulate_normalised(rig: StereoRig, nl: np.ndarray, nr: np.ndarray
                             ) -> tuple[np.ndarray, np.ndarray]:
     """``triangulate`` from ideal normalised coordinates (the undistortion is the costly
@@ -168,20 +224,12 @@ def _triangulate_normalised(rig: StereoRig, nl: np.ndarray, nr: np.ndarray
     n = len(nl)
     xyz = np.full((n, 3), np.nan)
     err = np.full(n, np.nan)
-    ok = np.all(np.isfinite(nl), axis=1) & np.all(np.isfinite(nr), axis=1)
-    if not ok.any():
-        return xyz, err
-    pl = _ideal_pixels(rig.left, nl[ok])
-    pr = _ideal_pixels(rig.right, nr[ok])
-    X = _dlt(nl[ok], nr[ok], rig.R, rig.T)
-    good = np.all(np.isfinite(X), axis=1) & (X[:, 2] > 0)
-    Xg = _refine(X[good], pl[good], pr[good], rig)
-    in_front = (Xg[:, 2] > 0) & ((Xg @ rig.R[2] + rig.T[2]) > 0)
-    Xg[~in_front] = np.nan
-    X[good] = Xg
-    X[~good] = np.nan
-    xyz[ok] = X
-    err[ok] = _reprojection_error(X, pl, pr, rig)
+    _triangulate_points(np.ascontiguousarray(nl, dtype=np.float64),
+                        np.ascontiguousarray(nr, dtype=np.float64),
+                        np.ascontiguousarray(rig.R, dtype=np.float64),
+                        np.ascontiguousarray(rig.T, dtype=np.float64).ravel(),
+                        np.ascontiguousarray(rig.left.K, dtype=np.float64),
+                        np.ascontiguousarray(rig.right.K, dtype=np.float64), _GN_STEPS, xyz, err)
     return xyz, err
 
 

@@ -82,9 +82,9 @@ def saturated(image: Any, positions: Any, valid: Any, subset_size: int, *,
     if img.dtype.kind not in "ui" or not valid.any():
         return out
     full = np.iinfo(img.dtype).max
-    clipped = (img >= full).astype(np.uint8)
-    if not clipped.any():
+    if int(img.max()) < full:  # the usual frame: one pass, no full-size temporaries
         return out
+    clipped = (img >= full).astype(np.uint8)
     sums = cv2.integral(clipped)  # (H+1, W+1) box sums in O(1) per point
     h, w = img.shape[:2]
     half = int(subset_size) // 2

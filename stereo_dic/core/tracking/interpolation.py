@@ -1,128 +1,52 @@
 """Sub-pixel image interpolation: bicubic B-spline (default), bicubic Keys, bilinear.
 
 The B-spline needs prefiltered coefficients. They are computed once per image, only over the
-rectangle the subsets cover (plus a margin that hides the truncated IIR filter's start-up), and
+rectangle the subsets cover (plus a margin, the reach of the truncated prefilter), and
 stored as ONE float32 value per pixel: the 4 x 4 kernel weights are evaluated on the fly in the
 matching loop instead of a 16-coefficient table per pixel (which costs ~300 MB for 5 MP).
 Keys and bilinear interpolate the grey values directly (the "coefficients" are the image).
 
-The prefilter is hand-written in numba (neither OpenCV nor numpy has a B-spline prefilter):
-the standard causal/anti-causal recursion with the pole sqrt(3) - 2 and mirror boundaries.
+The prefilter (the inverse of the B-spline's sampled kernel: a recursion with the pole
+sqrt(3) - 2) is applied as its impulse response truncated at 1.4e-7, a separable correlation in
+OpenCV with mirror boundaries; the matching loops are hand-written in numba (no library
+samples a B-spline at arbitrary points inside a fused IC-GN loop).
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numba import njit
 
-from stereo_dic.core.tracking.parallel import run_parallel, threads
 from stereo_dic.errors import InputError
 
 INTERPOLATIONS = ("bspline", "keys", "bilinear")
 INTERP_CODE = {name: i for i, name in enumerate(INTERPOLATIONS)}
-# Extra pixels prefiltered around the requested region so the recursion has settled
+# Extra pixels prefiltered around the requested region, the reach of the truncated prefilter
 # (|pole|^12 ~ 1.4e-7 of the grey value).
 PREFILTER_MARGIN = 12
 _POLE = math.sqrt(3.0) - 2.0
-_ROW_BLOCK = 16  # rows filtered together by _prefilter_rows
+#: the inverse of the sampled cubic B-spline [1 4 1] / 6: -6 z / (1 - z^2) z^|k|, z the pole
+_PREFILTER_TAPS = np.array([-6.0 * _POLE / (1.0 - _POLE ** 2) * _POLE ** abs(k)
+                            for k in range(-PREFILTER_MARGIN, PREFILTER_MARGIN + 1)])
 # Re-association and FMA contraction in the sampling loops; NaN/Inf semantics kept.
 FAST = {"contract", "reassoc", "arcp", "nsz"}
 
 
-@njit(cache=True, nogil=True)
-def _prefilter_rows(image, out, y0, x0, r0, r1):
-    """Horizontal B-spline prefilter of rows r0:r1 of out = image[y0:, x0:] (mirror ends).
-
-    The recursion along a row is one long dependency chain (latency bound, ~4 ns/px); so
-    ``_ROW_BLOCK`` rows are filtered side by side in a transposed buffer and the inner loop
-    runs across them (SIMD, throughput bound) - the same operations in the same order per
-    pixel, so the result is bit-identical to filtering row by row.
-    """
-    z = _POLE
-    cols = out.shape[1]
-    horizon = min(cols, 24)
-    buf = np.empty((cols, _ROW_BLOCK), dtype=np.float64)
-    s = np.empty(_ROW_BLOCK, dtype=np.float64)
-    for rb in range(r0, r1, _ROW_BLOCK):
-        nb = min(_ROW_BLOCK, r1 - rb)
-        for c in range(cols):
-            for k in range(nb):
-                buf[c, k] = image[y0 + rb + k, x0 + c]
-        for k in range(nb):
-            s[k] = buf[0, k]
-        zk = z
-        for j in range(1, horizon):
-            for k in range(nb):
-                s[k] += zk * buf[j, k]
-            zk *= z
-        for k in range(nb):
-            buf[0, k] = s[k]
-        for c in range(1, cols):
-            for k in range(nb):
-                buf[c, k] += z * buf[c - 1, k]
-        for k in range(nb):
-            buf[cols - 1, k] = (z / (z * z - 1.0)) * (buf[cols - 1, k] + z * buf[cols - 2, k])
-        for c in range(cols - 2, -1, -1):
-            for k in range(nb):
-                buf[c, k] = z * (buf[c + 1, k] - buf[c, k])
-        for k in range(nb):
-            for c in range(cols):
-                out[rb + k, c] = 6.0 * buf[c, k]
-
-
-@njit(cache=True, nogil=True)
-def _prefilter_cols(out, c0, c1):
-    """Vertical pass over columns c0:c1 in place, walking the rows (cache friendly)."""
-    z = _POLE
-    rows = out.shape[0]
-    w = c1 - c0
-    buf = np.empty((rows, w), dtype=np.float64)
-    for r in range(rows):
-        for c in range(w):
-            buf[r, c] = out[r, c0 + c]
-    first = np.zeros(w, dtype=np.float64)
-    zk = 1.0
-    for k in range(min(rows, 24)):
-        for c in range(w):
-            first[c] += zk * buf[k, c]
-        zk *= z
-    for c in range(w):
-        buf[0, c] = first[c]
-    for r in range(1, rows):
-        for c in range(w):
-            buf[r, c] += z * buf[r - 1, c]
-    for c in range(w):
-        buf[rows - 1, c] = (z / (z * z - 1.0)) * (buf[rows - 1, c] + z * buf[rows - 2, c])
-    for r in range(rows - 2, -1, -1):
-        for c in range(w):
-            buf[r, c] = z * (buf[r + 1, c] - buf[r, c])
-    for r in range(rows):
-        for c in range(w):
-            out[r, c0 + c] = 6.0 * buf[r, c]
-
-
 def _bspline_prefilter(image: np.ndarray, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
-    """B-spline coefficients of image[y0:y1, x0:x1] (float32), both passes on the threads."""
+    """B-spline coefficients of image[y0:y1, x0:x1] (float32, mirror boundaries).
 
-    out = np.empty((y1 - y0, x1 - x0), dtype=np.float32)
-    n = 2 * threads()
-    bands = np.linspace(0, out.shape[0], n + 1).astype(int)
-    run_parallel(_prefilter_rows, [(image, out, y0, x0, int(bands[i]), int(bands[i + 1]))
-                                   for i in range(n) if bands[i + 1] > bands[i]])
-    blocks = list(range(0, out.shape[1], 64)) + [out.shape[1]]
-    groups = np.array_split(np.arange(len(blocks) - 1), n)
-    run_parallel(_prefilter_cols_many, [(out, np.array([blocks[i] for i in g] +
-                                                       [blocks[g[-1] + 1]], dtype=np.int64))
-                                        for g in groups if g.size])
-    return out
-
-
-@njit(cache=True, nogil=True)
-def _prefilter_cols_many(out, edges):
-    for i in range(edges.shape[0] - 1):
-        _prefilter_cols(out, edges[i], edges[i + 1])
+    The prefilter's impulse response is the two-sided geometric sequence of ``_PREFILTER_TAPS``
+    (|k| <= PREFILTER_MARGIN), so it is one separable correlation, done by OpenCV: threaded,
+    outside the GIL and ~2x faster than the causal/anti-causal recursion written in numba (the
+    coefficients agree to ~1e-6 of the grey range)."""
+    src = image[y0:y1, x0:x1]
+    if src.dtype == np.float64:
+        src = src.astype(np.float32)  # OpenCV filters no float64 image into float32
+    return cv2.sepFilter2D(src, cv2.CV_32F, _PREFILTER_TAPS, _PREFILTER_TAPS,
+                           borderType=cv2.BORDER_REFLECT_101)
 
 
 @njit(cache=True, nogil=True, fastmath=FAST, inline="always")
