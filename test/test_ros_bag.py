@@ -172,6 +172,25 @@ def test_killed_sqlite3_recording_stays_readable(tmp_path):
     assert got == [(0, 0), (1, 1), (2, 2)]
 
 
+def test_killed_writer_committing_per_flush_keeps_what_was_flushed(tmp_path):
+    """With commit_each=False a killed writer leaves exactly the messages before its last
+    flush() (a step's messages are kept whole or not at all)."""
+    path = tmp_path / "killed"
+    script = textwrap.dedent(f"""
+        import os, numpy as np
+        from stereo_dic.ros.bag import BagWriter
+        from stereo_dic.ros.image import array_to_image
+        bag = BagWriter({str(path)!r}, storage="sqlite3", commit_each=False).open()
+        for i in range(5):
+            bag.write("/stereo/left/image_raw", array_to_image(np.full((4, 4), i, np.uint8)), i)
+            if i in (1, 3):
+                bag.flush()
+        os._exit(0)
+    """)
+    subprocess.run([sys.executable, "-c", script], check=True, timeout=60, env=dict(os.environ))
+    assert [stamp for _, stamp, _ in read_messages(path)] == [0, 1, 2, 3]
+
+
 @pytest.mark.parametrize("storage", STORAGES)
 def test_error_inside_writer_keeps_what_was_written(tmp_path, storage):
     path = tmp_path / "partial"

@@ -161,8 +161,34 @@ def _window_sum(image: np.ndarray, kx: np.ndarray, ky: np.ndarray) -> np.ndarray
     return cv2.sepFilter2D(image, cv2.CV_64F, kx, ky, borderType=cv2.BORDER_CONSTANT)
 
 
+def _inverse_2x2(A: np.ndarray, det: np.ndarray) -> np.ndarray:
+    """Inverses of (n, 2, 2) matrices with determinants ``det`` (none zero), written out:
+    np.linalg.inv takes ~10x longer on a few thousand small matrices."""
+    inv = np.empty_like(A)
+    inv[:, 0, 0], inv[:, 1, 1] = A[:, 1, 1] / det, A[:, 0, 0] / det
+    inv[:, 0, 1], inv[:, 1, 0] = -A[:, 0, 1] / det, -A[:, 1, 0] / det
+    return inv
+
+
+def _inverse_3x3(M: np.ndarray) -> np.ndarray:
+    """Inverses of (n, 3, 3) matrices by the adjugate (NaN rows where singular)."""
+    a, b, c = M[:, 0, 0], M[:, 0, 1], M[:, 0, 2]
+    d, e, f = M[:, 1, 0], M[:, 1, 1], M[:, 1, 2]
+    g, h, k = M[:, 2, 0], M[:, 2, 1], M[:, 2, 2]
+    adj = np.empty_like(M)
+    adj[:, 0, 0], adj[:, 0, 1], adj[:, 0, 2] = e * k - f * h, c * h - b * k, b * f - c * e
+    adj[:, 1, 0], adj[:, 1, 1], adj[:, 1, 2] = f * g - d * k, a * k - c * g, c * d - a * f
+    adj[:, 2, 0], adj[:, 2, 1], adj[:, 2, 2] = d * h - e * g, b * g - a * h, a * e - b * d
+    det = a * adj[:, 0, 0] + b * adj[:, 1, 0] + c * adj[:, 2, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return adj / np.where(det != 0.0, det, np.nan)[:, None, None]
+
+
 def _batched_inverse(M: np.ndarray) -> np.ndarray:
-    """Inverses of (n, k, k) matrices; NaN for the (numerically) singular ones."""
+    """Inverses of (n, k, k) matrices; NaN for the (numerically) singular ones (the caller's
+    condition test rejects the nearly singular)."""
+    if M.shape[-1] == 3:  # first-order fits
+        return _inverse_3x3(M)
     try:
         return np.linalg.inv(M)
     except np.linalg.LinAlgError:
@@ -445,7 +471,7 @@ def _strain_from_gradients(A: np.ndarray, g: np.ndarray, ok: np.ndarray, measure
     scale = np.sum(A * A, axis=(1, 2))
     regular = np.abs(det) > 1e-12 * scale
     Ainv = np.full_like(A, np.nan)
-    Ainv[regular] = np.linalg.inv(A[regular])
+    Ainv[regular] = _inverse_2x2(A[regular], det[regular])
     F = g @ Ainv
     CmI = np.full((n, 2, 2), np.nan)
     CmI[ok] = np.swapaxes(F, 1, 2) @ F - np.eye(2)

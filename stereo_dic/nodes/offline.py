@@ -560,6 +560,8 @@ def _deliver_bag(g: OfflineGraph, bag, inputs: BagInputs, recorder: _Recorder,
                         writer.write(name, msg, stamp_to_ns(msg.header.stamp))  # reference
                 ledger.add(side, stamp_to_ns(msg.header.stamp))
             g.deliver(name, msg)
+            if writer is not None:
+                writer.flush()  # what this message caused (a whole pair after its 2nd image)
             _progress(len(recorder.done), total, t0, stream=progress)
         seconds = time.perf_counter() - t0
     finally:

@@ -1,6 +1,6 @@
 """Resuming an interrupted ``stereo-dic process``: the frames done are kept, the rest is done.
 
-``process`` writes ``OUT/results`` with the sqlite3 storage and a commit per message, and
+``process`` writes ``OUT/results`` with the sqlite3 storage and a commit per frame, and
 ``OUT/summary.json`` only at the very end (atomically), so a killed run leaves a readable
 results bag of the frames done and no summary (it does not look complete). With
 ``--storage mcap`` (the default) the finished bag is rewritten as MCAP just before the summary
@@ -53,7 +53,8 @@ FAILURE = "failure.json"
 STAGING = "results.mcap.part"  # the MCAP copy being written by finish_results
 RUN_FILES = (JOB, RESULTS, INTERRUPTED, SUMMARY, FAILURE, STAGING)
 RESULT_STORAGES = ("mcap", "sqlite3")
-RESULTS_BAG_OPTIONS = dict(storage="sqlite3", crash_safe=True,
+# committed once per delivered input message, i.e. per frame (``offline._deliver_bag``)
+RESULTS_BAG_OPTIONS = dict(storage="sqlite3", crash_safe=True, commit_each=False,
                            latched_suffixes=("camera_info", "seeds", "reference",
                                              "reference_image", "specimen_transform"))
 
@@ -153,6 +154,7 @@ def open_results(out: str | Path, job: Mapping[str, Any], *, resume: bool, frame
     writer = BagWriter(out / RESULTS, **RESULTS_BAG_OPTIONS).open()
     try:
         _copy_frames(src, writer, done)
+        writer.flush()
     except BaseException:
         writer.close()
         shutil.rmtree(out / RESULTS, ignore_errors=True)
@@ -229,6 +231,9 @@ class ResumingWriter:
             self.skipped += 1
             return
         self.writer.write(topic, msg, stamp_ns)
+
+    def flush(self) -> None:
+        self.writer.flush()
 
     def close(self) -> None:
         self.writer.close()

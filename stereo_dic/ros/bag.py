@@ -6,8 +6,9 @@ and rosbags both read what we write. Neither importing the message packages nor
 
 Interrupted writes: rosbags' sqlite3 writer keeps one transaction open until ``close()``, and
 its mcap writer keeps the chunk index in memory until the footer. With ``storage='sqlite3'``
-(and the default ``crash_safe=True``) every message is committed at once, so a killed process
-leaves a ``.db3`` that ``read_messages`` still reads (it falls back to the storage file when
+(and the default ``crash_safe=True``) every message is committed at once (or at each
+``flush()`` with ``commit_each=False``), so a killed process leaves a ``.db3`` that
+``read_messages`` still reads (it falls back to the storage file when
 ``metadata.yaml`` is missing). An interrupted ``.mcap`` cannot be read; use sqlite3 where a run
 may be killed.
 """
@@ -87,7 +88,7 @@ class BagWriter:
     """
 
     def __init__(self, path: str | Path, *, storage: Literal["mcap", "sqlite3"] = "mcap",
-                 compress: bool = False, crash_safe: bool = True,
+                 compress: bool = False, crash_safe: bool = True, commit_each: bool = True,
                  latched_suffixes: tuple[str, ...] = ("camera_info",)) -> None:
         if storage not in _STORAGES:
             raise BagError(f"unknown bag storage {storage!r}; use 'mcap' or 'sqlite3'")
@@ -96,6 +97,7 @@ class BagWriter:
             raise BagError(f"{self.path} exists already; choose a new output path")
         self.storage = storage
         self.crash_safe = crash_safe
+        self.commit_each = commit_each
         self.latched_suffixes = latched_suffixes
         self._writer = Writer(self.path, version=Writer.VERSION_LATEST,
                               storage_plugin=_STORAGES[storage])
@@ -166,13 +168,16 @@ class BagWriter:
         conn = self._connection(topic, msgtype)
         self._writer.write(conn, int(stamp_ns), raw)
         self.counts[topic] += 1
-        if self.crash_safe:
-            self._commit()
+        if self.crash_safe and self.commit_each:
+            self.flush()
 
-    def _commit(self) -> None:
+    def flush(self) -> None:
+        """Commit what was written (sqlite3): a killed process leaves it readable. A commit
+        costs ~1-2 ms (the rollback journal is created and removed), so a writer of many
+        messages per step (``commit_each=False``) commits once per step instead."""
         # rosbags has no public flush; its sqlite3 storage exposes the connection
-        conn = getattr(self._writer.storage, "conn", None)
-        if conn is not None:
+        conn = getattr(getattr(self._writer, "storage", None), "conn", None)
+        if self._open and conn is not None:
             conn.commit()
 
 
