@@ -101,34 +101,52 @@ def test_a_tracker_killed_mid_stream_is_restarted_and_rejoins(bag, tmp_path, ros
     """SIGKILL (no clean-up) of the right tracker 20 pairs into the stream: `stereo-dic run`
     starts it again, it takes up the current reference from the latched topics by itself
     within a few seconds, and from then on the graph keeps up, as accurately as offline."""
-    killed: list[int] = []
+    right_tracks: list[tuple[float, int]] = []  # (arrival, stamp) of right/dic/track
+    killed_at: list[float] = []
 
     def kill_when_due(run):
         got = run.watcher.got
-        if killed or got.reference_ns is None or len(got.points) < 20:
+        if killed_at or got.reference_ns is None or len(got.points) < 20:
             return
         pid = _node_pid(run, "right_tracker")
         if pid is not None:
             os.kill(pid, signal.SIGKILL)
-            killed.append(max(got.points))
+            killed_at.append(time.monotonic())
 
     with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5) as run:
+        _record_tracks(run, "right", right_tracks)
         run.play()
         got, log = _run(run, 100, 0.5, during=kill_when_due)
-    assert killed, log[-3000:]
+    assert killed_at, log[-3000:]
     assert "right_tracker exited" in log and "starting it again" in log, log[-3000:]
-    after = [s for s in bag_stamps(100, RATE_HZ) if s > killed[0]]
+    # the killed process's last track: what arrived up to 0.5 s after the kill (a new process
+    # needs seconds to start); pairs it had tracked may still be delivered after the kill
+    last_old = max(s for t, s in right_tracks if t < killed_at[0] + 0.5)
+    after = [s for s in bag_stamps(100, RATE_HZ) if s > last_old]
     back = next((s for s in after if s in got.points), None)
     # back within 10 s of wall clock (5 s of bag time at rate 0.5): a new process on a loaded
     # 2-core machine starts, discovers, takes the latched reference and tracks from the seeds
     # (3-6 s seen here)
-    assert back is not None and back - killed[0] <= 5e9, (back, killed, log[-3000:])
+    assert back is not None and back - last_old <= 5e9, (back, last_old, log[-3000:])
     late = [s for s in after if s >= back]
     delivered = [s for s in late if s in got.points]
-    assert len(delivered) >= 0.9 * len(late), f"{len(delivered)}/{len(late)}\n{log[-3000:]}"
+    missing = [i for i, s in enumerate(late) if s not in got.points]
+    assert len(delivered) >= 0.9 * len(late), \
+        f"{len(delivered)}/{len(late)}, missing pairs {missing} after the return\n{log[-3000:]}"
     offline = offline_from(bag, got.reference_ns, tmp_path)
     # the restarted tracker started again from the reference, not from the last frame
     compare(got.points, offline, delivered, exact_until=None)
+
+
+def _record_tracks(run: LiveRun, camera: str, into: list[tuple[float, int]]) -> None:
+    from sensor_msgs.msg import PointCloud2
+
+    from stereo_dic.ros import qos
+    from stereo_dic.ros.image import stamp_to_ns
+    run.watcher.node.create_subscription(
+        PointCloud2, f"{run.namespace.rstrip('/')}/{camera}/dic/track",
+        lambda msg: into.append((time.monotonic(), stamp_to_ns(msg.header.stamp))),
+        qos.results_qos())
 
 
 def test_5_mpx_at_5_hz_degrades_by_dropping_whole_pairs(tmp_path, ros_env):

@@ -117,6 +117,33 @@ def test_the_right_camera_catches_up_after_the_stereo_match():
     assert asked["left"] == asked["right"]
 
 
+def test_a_restarted_tracker_is_asked_again_for_the_pair_in_flight():
+    """The right tracker restarts: the request for pair 2 was sent while it was down. When it
+    takes up the reference again, pair 2 is asked for again at once (before its timeout), and
+    once answered the pair is processed as if nothing happened."""
+    s = PairScheduler(timeout_s=2.0)
+    for k in range(3):
+        s.image("left", k * NS)
+        s.image("right", k * NS)
+        if k == 0:
+            assert s.rejoined("right", 0.0) is None  # not tracking yet
+            s.begin(Pair(0, 0), 0.0, ready=SIDES)
+            assert s.rejoined("right", 0.0) is None  # the reference is what is in flight
+            s.track("left", 0)
+            s.track("right", 0)
+    asked = dict((side, pair) for side, pair in s.requests(0.1))
+    assert asked == {"left": Pair(NS, NS), "right": Pair(NS, NS)}
+    assert s.track("left", NS) is None and s.track("right", NS) == Pair(NS, NS)
+    assert dict(s.requests(0.2)) == {"left": Pair(2 * NS, 2 * NS),
+                                     "right": Pair(2 * NS, 2 * NS)}  # right's never arrives
+    assert s.track("left", 2 * NS) is None
+    assert s.rejoined("right", 1.0) == Pair(2 * NS, 2 * NS)
+    assert s.expire(2.5) == []  # asked again at 1.0: not overdue at 2.5 (it was, from 0.2)
+    assert s.track("right", 2 * NS) == Pair(2 * NS, 2 * NS)
+    assert s.rejoined("right", 3.0) is None  # nothing in flight
+    assert not s.dropped and s.processed == 3
+
+
 def test_a_graph_that_cannot_catch_up_goes_live_at_once():
     """The right trackers get the seeds after 2 s, but the left ones are too slow for the
     stream: as soon as the backlog grows with both cameras ready, the newest pairs are tracked

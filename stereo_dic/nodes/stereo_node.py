@@ -454,6 +454,7 @@ class StereoNode(DicNode):
     def on_track(self, side: str, msg: PointCloud2) -> None:
         stamp = stamp_to_ns(msg.header.stamp)
         arrays, grid = clouds.read(msg, clouds.TRACK_FIELDS)
+        self._check_rejoined(side, stamp)
         merged = self._tracks[side].add(stamp, arrays, grid)
         if merged is None or not self.schedule.expects(side, stamp) or \
                 not self._belongs_to_reference(side, merged):
@@ -461,6 +462,20 @@ class StereoNode(DicNode):
         self._received[(side, stamp)] = (msg.header, merged)
         self._pair_done(self.schedule.track(side, stamp))
         self._advance()
+
+    def _check_rejoined(self, side: str, stamp: int) -> None:
+        """A track of the reference frame that was not asked for: a tracker (or tile) of
+        ``side`` restarted and took up the reference; ask it again for the pair in flight,
+        whose request it may have missed while it started."""
+        ref = self.reference
+        if self.phase != "tracking" or ref is None or stamp != ref.pair.stamp(side) or \
+                self.schedule.expects(side, stamp):
+            return
+        pair = self.schedule.rejoined(side, time.monotonic())
+        if pair is not None:
+            self.get_logger().info(f"{side} tracker took up the reference again; pair "
+                                   f"{pair.left_ns} asked for again")
+            self.emit(topics.track_request(side), Header(stamp=ns_to_stamp(pair.stamp(side))))
 
     def on_reset_reference(self, request, response):
         """A new reference pair: the next complete image pair."""

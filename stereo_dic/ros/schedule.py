@@ -27,7 +27,8 @@ What is dropped, always whole pairs, and counted by cause:
 - ``timeout``: a pair whose requested track has not come ``timeout_s`` after the request, by
   the wall clock (``expire``) or by the stream's own stamps (the stream went on for
   ``timeout_s``; deterministic on a bag): a track lost on the way, a tracker restarted; the
-  camera is asked for the next pair;
+  camera is asked for the next pair. A restarted tracker announces itself by tracking the
+  reference frame again; its request in flight is then sent again at once (``rejoined``);
 - ``not_tracked`` (counted by the stereo node): a tracker answered that it could not track the
   image (it never arrived, or was refused);
 - ``unpaired``: an image whose partner never came (counted by the synchronizer).
@@ -145,6 +146,17 @@ class PairScheduler:
         self._sync = PairSynchronizer(self._paired, slop_s=self._sync.slop_ns / NS_PER_S,
                                       queue_size=self._sync.queue_size)
         self.latest = None
+
+    def rejoined(self, side: str, now: float) -> Pair | None:
+        """``side``'s trackers took up the reference again while tracking (one restarted): a
+        request sent while it started may never have reached it, so the pair in flight is
+        asked for again now rather than after ``timeout_s``; None when nothing is in flight."""
+        entry = self.in_flight[side]
+        if not self.active or entry is None or entry is self._reference or side in entry.done:
+            return None
+        entry.asked[side] = now
+        entry.asked_at_ns[side] = self._newest_ns
+        return entry.pair
 
     def expects(self, side: str, stamp_ns: int) -> bool:
         """Whether ``side``'s track of ``stamp_ns`` is the one in flight."""
