@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -97,6 +98,12 @@ def test_calibration_folder_replaces_the_bag_camera_info(stereo_bag, processed, 
     b = json.loads((tmp_path / "b" / "summary.json").read_text())["frames"]
     assert [f["valid_fraction"] for f in a] == pytest.approx([f["valid_fraction"] for f in b],
                                                              abs=0.02)
+
+
+def test_the_progress_bar_moves_once_per_pair(stereo_bag, tmp_path, capsys):
+    assert cli(["process", str(stereo_bag), "--out", str(tmp_path / "run")]) == 0
+    shown = re.findall(r"\r\[[#.]+\] (\d+)/(\d+) pairs", capsys.readouterr().err)
+    assert shown == [(str(k), str(len(MOTIONS))) for k in range(len(MOTIONS) + 1)]
 
 
 def test_one_camera_bag_is_a_2d_job(tmp_path):

@@ -544,6 +544,7 @@ def _deliver_bag(g: OfflineGraph, bag, inputs: BagInputs, recorder: _Recorder,
     total = inputs.count(inputs.left) if max_pairs is None else min(max_pairs,
                                                                      inputs.count(inputs.left))
     t0 = time.perf_counter()
+    shown = -1
     lefts = 0
     try:
         for side, info in infos.items():  # latched live: before any image
@@ -562,7 +563,9 @@ def _deliver_bag(g: OfflineGraph, bag, inputs: BagInputs, recorder: _Recorder,
             g.deliver(name, msg)
             if writer is not None:
                 writer.flush()  # what this message caused (a whole pair after its 2nd image)
-            _progress(len(recorder.done), total, t0, stream=progress)
+            if len(recorder.done) != shown:  # once per finished pair, not per message
+                shown = len(recorder.done)
+                _progress(shown, total, t0, stream=progress)
         seconds = time.perf_counter() - t0
     finally:
         if writer is not None:
