@@ -127,8 +127,7 @@ class PairScheduler:
         self._start_window(self._newest_ns)
         entry = self.in_flight[side]
         if entry is not None:
-            entry.asked[side] = now  # the reference frame's track is due from now
-            entry.asked_at_ns[side] = self._newest_ns
+            self._ask(entry, side, now)  # the reference frame's track is due from now
 
     def stop(self) -> None:
         """No reference any more (a new one is being chosen): forget the backlog."""
@@ -154,8 +153,7 @@ class PairScheduler:
         entry = self.in_flight[side]
         if not self.active or entry is None or entry is self._reference or side in entry.done:
             return None
-        entry.asked[side] = now
-        entry.asked_at_ns[side] = self._newest_ns
+        self._ask(entry, side, now)
         return entry.pair
 
     def expects(self, side: str, stamp_ns: int) -> bool:
@@ -188,11 +186,15 @@ class PairScheduler:
                 continue
             entry = self._next_for(side)
             if entry is not None:
-                entry.asked[side] = now
-                entry.asked_at_ns[side] = self._newest_ns
+                self._ask(entry, side, now)
                 self.in_flight[side] = entry
                 out.append((side, entry.pair))
         return out
+
+    def _ask(self, entry: _Entry, side: str, now: float) -> None:
+        """``side``'s track of ``entry`` is due from ``now`` (and from the newest stamp)."""
+        entry.asked[side] = now
+        entry.asked_at_ns[side] = self._newest_ns
 
     def _next_for(self, side: str) -> _Entry | None:
         other = SIDES[1 - SIDES.index(side)]
