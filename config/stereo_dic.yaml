@@ -177,15 +177,15 @@
     calibration_dir: ''
     # tracker instances per camera whose tiles are merged [read-only: a change needs a new reference, set it at start]
     tile_count: 1
-    # largest stamp difference (s) of a left/right pair [read-only: a change needs a new reference, set it at start]
-    sync_slop: 0.0
+    # largest stamp difference (s) of a left/right pair; 0 = equal stamps only (a hardware trigger); negative (-1, the default) = auto: half the frame period measured from the stamps, nearest stamps paired (free-running cameras; docs/ros-plumbing.md) [read-only: a change needs a new reference, set it at start]
+    sync_slop: -1.0
     # folder that keeps this node's reference state across restarts (empty: not kept) [read-only: a change needs a new reference, set it at start]
     state_dir: ''
     # take up the reference saved in state_dir instead of taking a new one (refused if it belongs to other settings) [read-only: a change needs a new reference, set it at start]
     resume: false
     # pairs whose rays miss by more than this (px) are invalid
     max_reprojection_px: 2.0
-    # compute image sharpness and brightness (for the defocus and lighting warnings) every n-th pair, reusing them in between (about 50 ms per 1 Mpx pair); 0 = never
+    # compute image sharpness and brightness (for the defocus and lighting warnings) every n-th pair, reusing them in between (about 20 ms per 1 Mpx pair); 0 = never
     image_statistics_every: 5
     # a requested track not received within this time gives its pair up (the cameras are asked for the next one)
     track_timeout_s: 2.0
@@ -277,8 +277,8 @@
     calibration_dir: ''
     # where ~/save writes left.yaml, right.yaml and report.json
     output_dir: calibration
-    # largest stamp difference (s) of a left/right pair [read-only: a change needs a new reference, set it at start]
-    sync_slop: 0.0
+    # largest stamp difference (s) of a left/right pair; 0 = equal stamps only (a hardware trigger); negative (-1, the default) = auto: half the frame period measured from the stamps, nearest stamps paired (free-running cameras; docs/ros-plumbing.md) [read-only: a change needs a new reference, set it at start]
+    sync_slop: -1.0
     # offer only every n-th pair to the detector (CPU)
     every_nth: 1
 

@@ -38,6 +38,7 @@ class Received:
     image_at: dict[int, float] = field(default_factory=dict)  # stamp -> left image arrival
     reference_ns: int | None = None
     diagnostics: dict[str, dict[str, str]] = field(default_factory=dict)  # node -> values
+    pair_warnings: dict[int, str] = field(default_factory=dict)  # stamp -> its /pair warnings
 
 
 def warm_kernel_cache() -> None:
@@ -86,6 +87,8 @@ class Watcher:
             for status in msg.status:
                 if status.name.startswith(ns + "/"):
                     values = {kv.key: kv.value for kv in status.values}
+                    if status.name.endswith("/pair") and "stamp" in values:
+                        self.got.pair_warnings[int(values["stamp"])] = values.get("warnings", "")
                     old = self.got.diagnostics.get(status.name, {})
                     if int(values.get("frames", 0)) >= int(old.get("frames", 0)):
                         self.got.diagnostics[status.name] = values

@@ -8,7 +8,13 @@ from sensor_msgs.msg import Image
 
 from stereo_dic.errors import InputError
 from stereo_dic.ros.image import ns_to_stamp
-from stereo_dic.ros.sync import PairSynchronizer, StereoSynchronizer
+from stereo_dic.ros.sync import (
+    AUTO_SLOP,
+    PairSynchronizer,
+    StereoSynchronizer,
+    pair_stamps,
+    timing_offset_warning,
+)
 
 MS = 1_000_000
 
@@ -103,8 +109,7 @@ def test_approximate_queue_overflow_drops_oldest():
 
 
 def test_bad_settings():
-    with pytest.raises(InputError):
-        PairSynchronizer(lambda a, b: None, slop_s=-1)
+    assert PairSynchronizer(lambda a, b: None, slop_s=AUTO_SLOP).auto  # negative: auto
     with pytest.raises(InputError):
         PairSynchronizer(lambda a, b: None, queue_size=0)
 
@@ -155,3 +160,97 @@ def test_fuzz_invariants(left, right, slop, interleave):
     if slop == 0:  # exact mode with in-order streams pairs every common stamp once
         common = sorted(set(left) & set(right))
         assert [p[0][1] for p in got] == common
+
+
+# ------------------------------------------------------------------ free-running cameras
+
+PERIOD = 100 * MS  # 10 Hz
+#: right camera offsets of a free-running pair of cameras (0.5-4 ms) and one at 30 ms
+FREE_RUNNING = [0.6, 3.9, 1.2, 0.5, 2.8, 4.0, 30.0, 1.7, 3.1, 0.9, 2.2, 3.6]
+
+
+def free_running_events(offsets_ms=FREE_RUNNING, period=PERIOD):
+    """Arrival order of two free-running cameras: each image arrives at its stamp."""
+    events = []
+    for k, off in enumerate(offsets_ms):
+        events += [("L", k * period), ("R", k * period + round(off * MS))]
+    return sorted(events, key=lambda e: e[1])
+
+
+def test_auto_pairs_every_free_running_pair_and_flags_the_odd_one():
+    sync, pairs = collector(slop_s=AUTO_SLOP)
+    feed(sync, free_running_events())
+    sync.flush()
+    expected = [(k * PERIOD, k * PERIOD + round(off * MS)) for k, off in enumerate(FREE_RUNNING)]
+    assert pairs == expected
+    assert (sync.dropped_left, sync.dropped_right) == (0, 0)
+    assert sync.period_ns == PERIOD and sync.window_ns() == PERIOD // 2
+    flagged = [k for k, (lft, rgt) in enumerate(pairs) if sync.timing_warning(lft, rgt)]
+    assert flagged == [FREE_RUNNING.index(30.0)]
+    assert "timing_offset" in sync.timing_warning(*pairs[flagged[0]])
+    values = sync.values()
+    assert values["frame_period_ms"] == 100.0 and values["sync_window_ms"] == 50.0
+    assert values["stamp_offset_ms_max"] == 30.0
+
+
+def test_auto_decides_a_close_pair_without_waiting_for_the_next_frame():
+    """After the period is known a pair closer than a quarter period is emitted at once (the
+    live graph does not wait a frame), a farther one when the next frame shows it is best."""
+    sync, pairs = collector(slop_s=AUTO_SLOP)
+    feed(sync, free_running_events([1.0, 2.0]))
+    assert pairs == [(0, MS), (PERIOD, PERIOD + 2 * MS)]
+    feed(sync, [("L", 2 * PERIOD), ("R", 2 * PERIOD + 30 * MS)])
+    assert len(pairs) == 2  # 30 ms: a later left image could still be closer
+    feed(sync, [("L", 3 * PERIOD)])
+    assert pairs[-1] == (2 * PERIOD, 2 * PERIOD + 30 * MS)
+
+
+def test_auto_pairs_equal_stamps_at_once_like_exact_mode():
+    sync, pairs = collector(slop_s=AUTO_SLOP)
+    feed(sync, [("L", 0), ("R", 0)])
+    assert pairs == [(0, 0)]  # no period known yet, equal stamps need none
+
+
+def test_exact_mode_says_why_free_running_cameras_never_pair():
+    sync, pairs = collector()
+    feed(sync, free_running_events())
+    assert pairs == []
+    reason = sync.no_pair_reason()
+    assert reason.startswith("no_pair:") and "sync_slop" in reason and "-1" in reason
+    assert "0.5-30.0 ms apart" in reason or "0.5-4.0 ms apart" in reason
+
+
+def test_auto_says_when_the_camera_clocks_differ():
+    """Two cameras whose clocks differ by a minute: nothing pairs, and the reason says so
+    (a constant offset below the stream's span would pair by nearest stamp instead)."""
+    events = [(side, t if side == "L" else t + 60_000 * MS)
+              for side, t in free_running_events([1.0] * 6)]
+    sync, pairs = collector(slop_s=AUTO_SLOP)
+    feed(sync, events)
+    assert pairs == []
+    reason = sync.no_pair_reason()
+    assert "ms apart" in reason and "clocks" in reason and "window is 50 ms" in reason
+
+
+def test_no_pair_reason_is_silent_while_pairs_form():
+    sync, _ = collector(slop_s=AUTO_SLOP)
+    feed(sync, free_running_events())
+    assert sync.no_pair_reason() is None
+
+
+def test_pair_stamps_is_the_synchronizer_rule_on_complete_streams():
+    events = free_running_events()
+    left = [t for s, t in events if s == "L"]
+    right = [t for s, t in events if s == "R"]
+    sync, pairs = collector(slop_s=AUTO_SLOP)
+    feed(sync, events)
+    sync.flush()
+    assert pair_stamps(left, right, AUTO_SLOP) == pairs
+    assert pair_stamps(left, right, 0.0) == []
+    assert len(pair_stamps(left, right, 0.005)) == len(FREE_RUNNING) - 1  # 30 ms is out
+
+
+def test_timing_offset_threshold_is_a_tenth_of_the_period():
+    assert timing_offset_warning(10 * MS, PERIOD) is None
+    assert timing_offset_warning(-11 * MS, PERIOD).startswith("timing_offset: right image -11.0")
+    assert timing_offset_warning(30 * MS, None) is None  # period unknown: no claim

@@ -58,8 +58,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a view is kept only if its (x, y, size, skew) differs by this "
                              "much (L1) from every kept view; 0 keeps all (default 0.05: drops "
                              "repeated frames of a still target)")
-    parser.add_argument("--slop", type=float, default=0.0,
-                        help="largest left/right stamp difference of a pair, seconds")
+    parser.add_argument("--slop", type=float, default=-1.0,
+                        help="largest left/right stamp difference of a pair, seconds; 0 = "
+                             "equal stamps only; negative (default) = auto: half the frame "
+                             "period, nearest stamps paired (free-running cameras)")
     parser.add_argument("--quiet", action="store_true", help="print only the summary")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace the calibration files already in --out")

@@ -1,9 +1,9 @@
 """calibration_node: collects stereo views of a target live and calibrates the pair.
 
-Subscribes ``left/image_raw`` and ``right/image_raw`` (sensor-data QoS, synchronised by stamp
-within ``sync_slop``), offers each pair to the core ``Calibrator`` (which keeps a view only if it
-adds coverage) and publishes ``calibration/overlay`` (rgb8: the detected target points and the
-coverage). Services (std_srvs/Trigger): ``~/calibrate`` (run the calibration, publish the
+Subscribes ``left/image_raw`` and ``right/image_raw`` (sensor-data QoS, paired by nearest stamp
+within ``sync_slop``, by default half the frame period), offers each pair to the core
+``Calibrator`` (which keeps a view only if it adds coverage) and publishes
+``calibration/overlay`` (rgb8: the detected target points and the coverage). Services (std_srvs/Trigger): ``~/calibrate`` (run the calibration, publish the
 result), ``~/save`` (write left.yaml, right.yaml, report.json to ``output_dir``), ``~/reset``
 (forget the views). Publishes ``left/camera_info`` and ``right/camera_info`` transient local:
 at start from ``calibration_dir`` if it holds a saved calibration, then after each calibrate.
@@ -28,7 +28,7 @@ from stereo_dic.errors import StereoDicError
 from stereo_dic.nodes.common import IMAGE_QOS, LATCHED_QOS, RESULT_QOS, DicNode
 from stereo_dic.nodes.parameters import ParamSpec
 from stereo_dic.ros.image import array_to_image, image_to_gray, stamp_to_ns
-from stereo_dic.ros.sync import StereoSynchronizer
+from stereo_dic.ros.sync import AUTO_SLOP, SYNC_SLOP_TEXT, StereoSynchronizer
 
 TARGET_KINDS = ("chessboard", "charuco", "circles", "acircles")
 K3_CHOICES = {"auto": None, "free": False, "held": True}  # -> CalibrationSettings.fix_k3
@@ -58,8 +58,7 @@ def parameter_specs() -> list[ParamSpec]:
         ParamSpec("calibration_dir", "", "saved calibration to publish at start", read_only=True),
         ParamSpec("output_dir", "calibration", "where ~/save writes left.yaml, right.yaml and "
                   "report.json"),
-        ParamSpec("sync_slop", 0.0, "largest stamp difference (s) of a left/right pair",
-                  0.0, 1.0, read_only=True),
+        ParamSpec("sync_slop", AUTO_SLOP, SYNC_SLOP_TEXT, -1.0, 1.0, read_only=True),
         ParamSpec("every_nth", 1, "offer only every n-th pair to the detector (CPU)", 1, 1000),
     ]
 

@@ -14,7 +14,6 @@ camera clock reset), no image of the other camera, or the nodes' refusal.
 """
 from __future__ import annotations
 
-import bisect
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +21,7 @@ from typing import Any
 
 from stereo_dic.errors import BagError, InputError
 from stereo_dic.ros import topics
+from stereo_dic.ros.sync import pair_stamps
 
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 INFO_TYPE = "sensor_msgs/msg/CameraInfo"
@@ -31,7 +31,8 @@ MODES = ("auto", "stereo", "2d")
 DROP_CAUSES = {
     "duplicate_stamp": "a stamp repeated an earlier image's",
     "stamp_backwards": "a stamp older than the one before (a camera clock reset?)",
-    "no_right_frame": "no right image with the left one's stamp",
+    "no_right_frame": "no right image within the pairing window (sync_slop; auto: half the "
+                      "frame period) of the left one's stamp",
     "no_left_frame": "no left image for a right one",
     "not_processed": "refused or not tracked by the nodes (summary.json nodes.*.last_error)",
 }
@@ -196,9 +197,9 @@ def record_camera_infos(folder: Path, infos: dict[str, Any]) -> None:
 class PairLedger:
     """The stamps of the images delivered to the graph, per camera, in arrival order."""
 
-    def __init__(self, stereo: bool, slop_ns: int = 0) -> None:
+    def __init__(self, stereo: bool, slop_s: float = 0.0) -> None:
         self.stereo = stereo
-        self.slop_ns = slop_ns
+        self.slop_s = slop_s  # the stereo node's sync_slop (negative: auto)
         self.stamps: dict[str, list[int]] = {"left": [], "right": []}
 
     def add(self, side: str, stamp_ns: int) -> None:
@@ -211,7 +212,9 @@ class PairLedger:
     def dropped(self, processed: set[int]) -> dict[str, int]:
         """Cause -> number of pairs that gave no result (keys of ``DROP_CAUSES``); the counts
         add up to ``pairs - len(processed)``."""
-        right = sorted(set(self.stamps["right"]))
+        paired = {left for left, _ in pair_stamps(sorted(set(self.stamps["left"])),
+                                                   sorted(set(self.stamps["right"])),
+                                                   self.slop_s)}
         causes: Counter[str] = Counter()
         claimed: set[int] = set()
         seen: set[int] = set()
@@ -223,7 +226,7 @@ class PairLedger:
                 causes["duplicate_stamp"] += 1
             elif newest is not None and stamp < newest:
                 causes["stamp_backwards"] += 1
-            elif self.stereo and not self._paired(stamp, right):
+            elif self.stereo and stamp not in paired:
                 causes["no_right_frame"] += 1
             else:
                 causes["not_processed"] += 1
@@ -233,10 +236,6 @@ class PairLedger:
         if self.stereo and extra > 0:
             causes["no_left_frame"] += extra
         return dict(causes)
-
-    def _paired(self, stamp: int, others: list[int]) -> bool:
-        i = bisect.bisect_left(others, stamp - self.slop_ns)
-        return i < len(others) and others[i] <= stamp + self.slop_ns
 
 
 def describe_drops(dropped: dict[str, int]) -> str:

@@ -496,7 +496,7 @@ def _run(bag, out: Path, inputs: BagInputs, specs, infos: dict, job: dict, *,
                       parallel=True) as g:
         recorder = _Recorder(None, stereo=stereo, namespace=namespace)
         slop = g.node("stereo_node").params["sync_slop"] if stereo else 0.0
-        ledger = PairLedger(stereo, round(slop * 1e9))
+        ledger = PairLedger(stereo, slop)
         if write_results:
             description = resuming.job_description(
                 bag, calibration_dir=job["calibration_dir"], params_file=job["params_file"],
@@ -566,6 +566,11 @@ def _deliver_bag(g: OfflineGraph, bag, inputs: BagInputs, recorder: _Recorder,
             if len(recorder.done) != shown:  # once per finished pair, not per message
                 shown = len(recorder.done)
                 _progress(shown, total, t0, stream=progress)
+        if inputs.stereo:  # the images still waiting for a partner pair now or are counted
+            g.node("stereo_node").end_of_input()
+            g.bus.drain()
+            if writer is not None:
+                writer.flush()
         seconds = time.perf_counter() - t0
     finally:
         if writer is not None:
@@ -579,6 +584,9 @@ def _raise_if_nothing(g: OfflineGraph, recorder: _Recorder, stereo: bool) -> Non
     if recorder.frames:
         return
     reasons = [f"{n.get_name()}: {n.health.last_error}" for n in g.nodes if n.health.last_error]
+    if stereo:
+        unpaired = g.node("stereo_node").schedule.sync.no_pair_reason()
+        reasons += [unpaired] if unpaired else []
     hint = "; ".join(reasons) or ("no stereo pair could be formed" if stereo
                                   else "no image could be tracked")
     raise StereoDicError(f"no frame was processed ({hint})")

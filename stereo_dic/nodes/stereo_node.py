@@ -71,7 +71,7 @@ from stereo_dic.ros.image import (
     stamp_to_ns,
 )
 from stereo_dic.ros.schedule import SIDES, Pair, PairScheduler
-from stereo_dic.ros.sync import STALE_TIMEOUT_S, StaleWatch
+from stereo_dic.ros.sync import AUTO_SLOP, STALE_TIMEOUT_S, SYNC_SLOP_TEXT, StaleWatch
 from stereo_dic.ros.transform import transform_stamped
 
 MAX_PENDING_STAMPS = 30  # incomplete tile sets kept per camera before the oldest is dropped
@@ -167,8 +167,7 @@ def parameter_specs() -> list[ParamSpec]:
                   "camera_info topics", read_only=True),
         ParamSpec("tile_count", 1, "tracker instances per camera whose tiles are merged",
                   1, 256, read_only=True),
-        ParamSpec("sync_slop", 0.0, "largest stamp difference (s) of a left/right pair",
-                  0.0, 1.0, read_only=True),
+        ParamSpec("sync_slop", AUTO_SLOP, SYNC_SLOP_TEXT, -1.0, 1.0, read_only=True),
         ParamSpec("state_dir", "", "folder that keeps this node's reference state across "
                   "restarts (empty: not kept)", read_only=True),
         ParamSpec("resume", False, "take up the reference saved in state_dir instead of "
@@ -388,7 +387,16 @@ class StereoNode(DicNode):
                 self.health.warnings = stale
                 self.get_logger().warning(stale[0], throttle_duration_sec=5.0)
         self._count_drops()
+        sync = self.schedule.sync  # the pairing window and the cameras' stamp offsets
+        extra = [*(extra or []), diagnostics.status(
+            f"{self.health.name}/sync", diagnostics.OK, "stereo pairing", sync.values())]
         super().publish_health(extra, stamp)
+
+    def end_of_input(self) -> None:
+        """The input ended (a bag): the images still waiting for a partner pair or are
+        counted."""
+        self.schedule.end_of_streams()
+        self._advance()
 
     # ------------------------------------------------------------------ inputs
     def on_image(self, side: str, msg: Image) -> None:
@@ -413,7 +421,15 @@ class StereoNode(DicNode):
             kept.popitem(last=False)
         self._first_seen.setdefault(stamp, now_s())
         self.schedule.image(side, stamp)
+        self._warn_if_unpaired()
         self._advance()
+
+    def _warn_if_unpaired(self) -> None:
+        """Images of both cameras arrive but none pair: say why (stamps, the setting)."""
+        reason = self.schedule.sync.no_pair_reason()
+        if reason:
+            self.health.warnings = [reason]
+            self.get_logger().warning(reason, throttle_duration_sec=5.0)
 
     def on_camera_info(self, side: str, msg: CameraInfo) -> None:
         if self.params["calibration_dir"]:
@@ -751,8 +767,11 @@ class StereoNode(DicNode):
         valid = lt["valid"] & rt["valid"] & session.valid
         rec = session.reconstructor
         result = rec.update(left_px, right_px, valid, lt["zncc"], rt["zncc"])
-        warnings = _health_warnings(session, job, left_px, right_px, result,
-                                    self.params["image_statistics_every"])
+        # two images of different instants tell nothing about the rig: such a pair is
+        # flagged for its timing, and kept out of the rig-health checks
+        timing = self.schedule.sync.timing_warning(job.pair.left_ns, job.pair.right_ns)
+        warnings = [timing] if timing else _health_warnings(
+            session, job, left_px, right_px, result, self.params["image_statistics_every"])
         motion = _recalibrate(session, self.params["health.self_recalibration"])
         if motion is not None:  # this pair again, with the corrected extrinsics
             result = rec.update(left_px, right_px, valid, lt["zncc"], rt["zncc"])
@@ -768,6 +787,7 @@ class StereoNode(DicNode):
         mean_zncc = float(zncc.mean()) if zncc.size else float("nan")
         report = {"stamp": int(job.pair.left_ns), "valid_fraction": result.valid_fraction,
                   "epipolar_rms_px": result.epipolar_rms_px, "mean_zncc": mean_zncc,
+                  "stamp_offset_ms": (job.pair.right_ns - job.pair.left_ns) / 1e6,
                   "warnings": warnings}
         if session.recalibrated:
             report["recalibrated"] = session.recalibrated

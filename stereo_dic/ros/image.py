@@ -3,19 +3,25 @@
 Reading is zero-copy where the layout allows it: the returned array is a strided view of
 ``msg.data`` (so it shares memory with the message; copy it if the message will be reused).
 Byte-swapping (``is_bigendian`` on a little-endian host) and debayering make a copy.
+
+sensor_msgs/CompressedImage (image_transport's ``<camera>/image_raw/compressed``) is decoded
+with OpenCV (``decompress_image``): PNG and TIFF are lossless (8 and 16 bit come back bit for
+bit), JPEG is lossy (``is_lossy``; docs/ros-plumbing.md says what it costs DIC). The size in
+the file's header is checked against ``core.limits`` before OpenCV allocates the pixels.
 """
 from __future__ import annotations
 
 import array
+import io
 import sys
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from builtin_interfaces.msg import Time
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CompressedImage, Image
 
-from stereo_dic.core.limits import MAX_IMAGE_PIXELS, check_image_header
+from stereo_dic.core.limits import MAX_IMAGE_PIXELS, MAX_MESSAGE_BYTES, check_image_header
 from stereo_dic.errors import InputError, MessageConversionError
 
 DEFAULT_MAX_PIXELS = MAX_IMAGE_PIXELS
@@ -188,4 +194,69 @@ def bytes_to_uint8_array(arr: np.ndarray) -> array.array:
     """
     out = array.array("B")
     out.frombytes(memoryview(np.ascontiguousarray(arr)).cast("B"))
+    return out
+
+
+# ------------------------------------------------------------------ CompressedImage
+
+#: the formats ``compress_image`` writes (OpenCV file extensions)
+COMPRESSED_FORMATS = {"png": ".png", "tiff": ".tiff", "jpeg": ".jpg"}
+_JPEG_MAGIC = b"\xff\xd8"
+
+
+def compress_image(msg: Image, fmt: str, *, jpeg_quality: int = 95) -> CompressedImage:
+    """Image -> CompressedImage as image_transport's compressed publisher writes it
+    (``format`` "<encoding>; <fmt> compressed <encoding>")."""
+    if fmt not in COMPRESSED_FORMATS:
+        raise InputError(f"compressed format {fmt!r}; use one of {', '.join(COMPRESSED_FORMATS)}")
+    gray = np.ascontiguousarray(image_to_gray(msg))
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if fmt == "jpeg" else []
+    ok, buf = cv2.imencode(COMPRESSED_FORMATS[fmt], gray, params)
+    if not ok:
+        raise MessageConversionError(f"OpenCV could not encode a {gray.dtype} image as {fmt}")
+    out = CompressedImage()
+    out.header = msg.header
+    encoding = "mono16" if gray.dtype == np.uint16 else "mono8"
+    out.format = f"{encoding}; {fmt} compressed {encoding}"
+    out.data = bytes_to_uint8_array(buf)
+    return out
+
+
+def is_lossy(msg: CompressedImage) -> bool:
+    """A JPEG payload (by its magic bytes, whatever ``format`` claims)."""
+    return bytes(msg.data[:2]) == _JPEG_MAGIC
+
+
+def compressed_size(data: bytes) -> tuple[int, int]:
+    """(width, height) from a compressed image's file header, without decoding the pixels."""
+    from PIL import Image as PilImage
+    from PIL import UnidentifiedImageError
+    try:
+        with PilImage.open(io.BytesIO(data)) as header:
+            return int(header.width), int(header.height)
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+        raise MessageConversionError(f"compressed image is not a PNG, TIFF or JPEG file "
+                                     f"({' '.join(str(exc).split())[:120]})") from None
+
+
+def decompress_image(msg: CompressedImage, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> Image:
+    """CompressedImage -> Image (mono8/mono16 grey, or the colour it holds as bgr8/bgr16),
+    with the message's header; MessageConversionError for an undecodable or oversized one."""
+    data = memoryview(msg.data).cast("B")
+    if data.nbytes == 0:
+        raise MessageConversionError("compressed image has no data")
+    if data.nbytes > MAX_MESSAGE_BYTES:
+        raise MessageConversionError(f"compressed image of {data.nbytes} bytes exceeds the "
+                                     f"limit of {MAX_MESSAGE_BYTES}")
+    raw = bytes(data)
+    width, height = compressed_size(raw)
+    check_image_header(width, height, width, 1, width * height, max_pixels=max_pixels)
+    pixels = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
+    if pixels is None or pixels.shape[:2] != (height, width):
+        raise MessageConversionError(f"OpenCV could not decode the {msg.format or 'unnamed'} "
+                                     f"compressed image ({data.nbytes} bytes)")
+    if pixels.ndim == 3 and pixels.shape[2] == 4:
+        pixels = cv2.cvtColor(pixels, cv2.COLOR_BGRA2BGR)
+    out = array_to_image(pixels, None if pixels.dtype != np.float32 else "32FC1")
+    out.header = msg.header
     return out

@@ -101,6 +101,15 @@ class PairScheduler:
         """An image arrived (stamps of one camera must grow; older ones are refused)."""
         (self._sync.add_left if side == "left" else self._sync.add_right)(stamp_ns, None)
 
+    def end_of_streams(self) -> None:
+        """No more images (the end of a bag): pair what still can, count the rest."""
+        self._sync.flush()
+
+    @property
+    def sync(self) -> PairSynchronizer:
+        """The pairing of the images (its window, stamp offsets, why no pair forms)."""
+        return self._sync
+
     def begin(self, reference: Pair, now: float, *, ready: tuple[str, ...] = ("left",),
               reference_tracked: bool = False) -> None:
         """Tracking starts at ``reference``: its tracks come without a request (the trackers
@@ -142,7 +151,7 @@ class PairScheduler:
         forget everything but the counts."""
         self.stop()
         self._unpaired_before += self.unpaired
-        self._sync = PairSynchronizer(self._paired, slop_s=self._sync.slop_ns / NS_PER_S,
+        self._sync = PairSynchronizer(self._paired, slop_s=self._sync.slop_s,
                                       queue_size=self._sync.queue_size)
         self.latest = None
 

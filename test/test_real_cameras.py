@@ -1,0 +1,113 @@
+"""Inputs as real rigs and recorders make them: free-running stamps, compressed images.
+
+The bags are one small synthetic plate bag (``nodes_scene``) re-recorded by
+``synthetic.recordings.re_record``; every run uses the default parameters.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+from nodes_helpers import process_bag
+from nodes_scene import PlateMotion, make_stereo_bag
+
+from stereo_dic.synthetic.recordings import re_record
+
+pytestmark = pytest.mark.ros
+
+PAIRS = 8
+MOTIONS = [PlateMotion((k * 5e-5, 0.0, k * 1e-4), 0.0002 * k) for k in range(PAIRS)]
+#: right camera offsets (ms): free-running 0.5-4 ms, the 6th pair 30 ms
+OFFSETS_MS = (0.6, 3.9, 1.2, 0.5, 2.8, 30.0, 1.7, 3.1)
+ODD = OFFSETS_MS.index(30.0)
+
+
+@pytest.fixture(scope="module")
+def raw_bag(tmp_path_factory):
+    path = tmp_path_factory.mktemp("bags") / "plate"
+    make_stereo_bag(path, MOTIONS)
+    return path
+
+
+@pytest.fixture(scope="module")
+def free_running(raw_bag, tmp_path_factory):
+    bag = re_record(raw_bag, tmp_path_factory.mktemp("bags") / "free", right_offsets_ms=OFFSETS_MS)
+    out = process_bag(bag, tmp_path_factory.mktemp("out") / "run")
+    return json.loads((out / "summary.json").read_text())
+
+
+def test_free_running_cameras_pair_every_frame_with_default_parameters(free_running):
+    assert free_running["status"] == "complete", free_running["dropped_pairs"]
+    assert free_running["frames_processed"] == PAIRS
+    assert free_running["dropped_pairs"] == {}
+
+
+def test_the_pair_with_a_large_stamp_offset_is_flagged_as_timing(free_running):
+    flagged = [k for k, f in enumerate(free_running["frames"])
+               if any(w.startswith("timing_offset") for w in f["warnings"])]
+    assert flagged == [ODD]
+    odd = free_running["frames"][ODD]["warnings"]
+    assert "+30.0 ms" in odd[0] and not any(w.startswith("camera_moved") for w in odd)
+
+
+def test_exact_pairing_of_free_running_cameras_says_why_nothing_pairs(raw_bag, tmp_path, capfd):
+    from bad_input_helpers import one_error_line, run_cli
+    bag = re_record(raw_bag, tmp_path / "free", right_offsets_ms=OFFSETS_MS)
+    params = tmp_path / "exact.yaml"
+    params.write_text("/**:\n  ros__parameters:\n    sync_slop: 0.0\n")
+    line = one_error_line(run_cli(capfd, "process", bag, "--out", tmp_path / "o",
+                                  "--params", params, "--quiet"), "process")
+    assert "no_pair" in line and "0.5-30.0 ms apart" in line and "sync_slop" in line
+
+
+def test_a_fixed_slop_accounts_for_every_pair_by_cause(raw_bag, tmp_path):
+    """sync_slop 5 ms: the 30 ms pair is lost as no_right_frame, every other pair (the last
+    one too: the end of the bag pairs what still waits) has its result."""
+    bag = re_record(raw_bag, tmp_path / "free", right_offsets_ms=OFFSETS_MS)
+    params = tmp_path / "slop.yaml"
+    params.write_text("/**:\n  ros__parameters:\n    sync_slop: 0.005\n")
+    out = process_bag(bag, tmp_path / "o", "--params", str(params))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames_processed"] == PAIRS - 1
+    assert summary["dropped_pairs"] == {"no_right_frame": 1}
+    stamps = [f["stamp"] for f in summary["frames"]]
+    assert stamps[-1] == max(stamps) and len(stamps) == PAIRS - 1
+
+
+# ------------------------------------------------------------------ live
+
+LIVE_PAIRS = 40
+LIVE_ODD = 17  # the pair whose right image is 30 ms late
+
+
+@pytest.fixture(scope="module")
+def live_free_running(tmp_path_factory):
+    from stereo_dic.synthetic.plate_stream import rigid_motions, write_plate_bag
+    from stereo_dic.synthetic.recordings import FREE_RUNNING_OFFSETS_MS
+    folder = tmp_path_factory.mktemp("live")
+    write_plate_bag(folder / "raw", rigid_motions(LIVE_PAIRS), width=640, height=512)
+    offsets = [FREE_RUNNING_OFFSETS_MS[k % len(FREE_RUNNING_OFFSETS_MS)]
+               for k in range(LIVE_PAIRS)]
+    offsets[LIVE_ODD] = 30.0
+    return re_record(folder / "raw", folder / "free", right_offsets_ms=offsets)
+
+
+@pytest.mark.slow
+def test_live_free_running_cameras_pair_with_default_parameters(live_free_running, tmp_path,
+                                                                ros_env):
+    from live_harness import LiveRun, bag_stamps
+    env = {**ros_env, "ROS_DOMAIN_ID": os.environ.get("ROS_DOMAIN_ID", ros_env["ROS_DOMAIN_ID"])}
+    with LiveRun(live_free_running, tmp_path / "live.log", env, rate=0.5) as run:
+        run.play()
+        run.wait_played(LIVE_PAIRS / 5 + 90, settle_s=6.0)
+        got, log = run.watcher.got, run.log()
+    assert got.reference_ns is not None, log[-3000:]
+    after = [s for s in bag_stamps(LIVE_PAIRS, 10.0) if s >= got.reference_ns]
+    assert len([s for s in after if s in got.points]) >= 0.9 * len(after), log[-3000:]
+    odd = bag_stamps(LIVE_PAIRS, 10.0)[LIVE_ODD]
+    flagged = sorted(s for s, w in got.pair_warnings.items() if "timing_offset" in w)
+    assert odd in got.points and flagged == [odd], got.pair_warnings
+    sync = next(v for k, v in got.diagnostics.items() if k.endswith("stereo_node/sync"))
+    assert float(sync["sync_window_ms"]) == 50.0 and float(sync["frame_period_ms"]) == 100.0
+    assert 0.5 <= abs(float(sync["stamp_offset_ms_median"])) <= 4.0
