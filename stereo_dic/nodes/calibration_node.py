@@ -3,10 +3,11 @@
 Subscribes ``left/image_raw`` and ``right/image_raw`` (sensor-data QoS, paired by nearest stamp
 within ``sync_slop``, by default half the frame period), offers each pair to the core
 ``Calibrator`` (which keeps a view only if it adds coverage) and publishes
-``calibration/overlay`` (rgb8: the detected target points and the coverage). Services (std_srvs/Trigger): ``~/calibrate`` (run the calibration, publish the
-result), ``~/save`` (write left.yaml, right.yaml, report.json to ``output_dir``), ``~/reset``
-(forget the views). Publishes ``left/camera_info`` and ``right/camera_info`` transient local:
-at start from ``calibration_dir`` if it holds a saved calibration, then after each calibrate.
+``calibration/overlay`` (rgb8: the detected target points and the coverage). Services
+(std_srvs/Trigger): ``~/calibrate`` (run the calibration, publish the result), ``~/save``
+(write left.yaml, right.yaml, report.json to ``output_dir``), ``~/reset`` (forget the views).
+Publishes ``left/camera_info`` and ``right/camera_info`` transient local: at start from
+``calibration_dir`` if it holds a saved calibration, then after each calibrate.
 
 Target detection and the bundle adjustment run on the node's worker thread: images keep being
 received meanwhile (a pair that waited while a view was detected is dropped and counted, the
