@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 
+import numpy as np
 import pytest
 from nodes_helpers import process_bag
 from nodes_scene import PlateMotion, make_stereo_bag
@@ -75,6 +76,63 @@ def test_a_fixed_slop_accounts_for_every_pair_by_cause(raw_bag, tmp_path):
     assert stamps[-1] == max(stamps) and len(stamps) == PAIRS - 1
 
 
+# ------------------------------------------------------------------ compressed images
+
+@pytest.fixture(scope="module")
+def raw_results(raw_bag, tmp_path_factory):
+    return process_bag(raw_bag, tmp_path_factory.mktemp("out") / "raw") / "results"
+
+
+@pytest.mark.parametrize("fmt", ["png", "tiff"])
+def test_lossless_compressed_bags_give_the_raw_bags_results_exactly(fmt, raw_bag, raw_results,
+                                                                   tmp_path, capfd):
+    from nodes_helpers import OUTPUTS, outputs_by_stamp
+
+    from stereo_dic.nodes import clouds
+    bag = re_record(raw_bag, tmp_path / fmt, compression=fmt)
+    results = process_bag(bag, tmp_path / "o") / "results"
+    assert "warning" not in capfd.readouterr().out
+    got, want = outputs_by_stamp(results), outputs_by_stamp(raw_results)
+    for topic, fields in OUTPUTS.items():
+        assert sorted(got[topic]) == sorted(want[topic]) and len(want[topic]) == PAIRS, topic
+        for stamp, msg in want[topic].items():
+            a, grid_a = clouds.read(got[topic][stamp], fields)
+            b, grid_b = clouds.read(msg, fields)
+            assert grid_a == grid_b
+            for name in fields:
+                np.testing.assert_array_equal(a[name], b[name], err_msg=f"{topic} {name}")
+
+
+def test_a_jpeg_bag_is_processed_with_a_warning(raw_bag, tmp_path, capfd):
+    bag = re_record(raw_bag, tmp_path / "jpeg", compression="jpeg")
+    out = process_bag(bag, tmp_path / "o")
+    printed = capfd.readouterr().out
+    assert printed.count("warning: /stereo/left/image_raw/compressed: JPEG (lossy)") == 1
+    assert "/stereo/right/image_raw/compressed: JPEG" in printed
+    assert json.loads((out / "summary.json").read_text())["frames_processed"] == PAIRS
+
+
+def test_a_corrupt_compressed_image_is_refused_and_counted(raw_bag, tmp_path):
+    from bad_input_helpers import rewrite
+
+    from stereo_dic.ros.image import bytes_to_uint8_array
+    png = re_record(raw_bag, tmp_path / "png", compression="png")
+
+    def corrupt(topic, k, msg):
+        if k == 3 and topic == "/stereo/right/image_raw/compressed":
+            msg.data = bytes_to_uint8_array(np.frombuffer(b"\x89PNG garbage" * 8, np.uint8))
+        return topic, msg
+    bag = rewrite(png, tmp_path / "corrupt", corrupt)
+    out = process_bag(bag, tmp_path / "o", "--allow-incomplete")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames_processed"] == PAIRS - 1
+    rejected = {name: n["rejected_messages"] for name, n in summary["nodes"].items()
+                if n["rejected_messages"]}
+    assert set(rejected) == {"right_tracker", "stereo_node"}, summary["nodes"]
+    assert "could not decode" in summary["nodes"]["right_tracker"]["last_error"] or \
+        "not a PNG" in summary["nodes"]["right_tracker"]["last_error"]
+
+
 # ------------------------------------------------------------------ live
 
 LIVE_PAIRS = 40
@@ -111,3 +169,21 @@ def test_live_free_running_cameras_pair_with_default_parameters(live_free_runnin
     sync = next(v for k, v in got.diagnostics.items() if k.endswith("stereo_node/sync"))
     assert float(sync["sync_window_ms"]) == 50.0 and float(sync["frame_period_ms"]) == 100.0
     assert 0.5 <= abs(float(sync["stamp_offset_ms_median"])) <= 4.0
+
+
+def test_calibrate_reads_a_png_compressed_bag_as_the_raw_one(tmp_path):
+    from stereo_dic.cli.main import main as cli
+    from stereo_dic.synthetic.scenarios import settings_with, write_scenario
+    raw = tmp_path / "raw"
+    write_scenario("calibration", raw, settings_with(frames=10, width=320, height=256, seed=3,
+                                                     distance=0.35))
+    png = re_record(raw, tmp_path / "png", compression="png")
+    argv = ["--target", "chessboard", "--rows", "8", "--cols", "11", "--quiet"]
+    from stereo_dic.synthetic.truth import load_truth
+    square = load_truth(raw).extra["target"]["square"]
+    for bag, out in ((raw, tmp_path / "cal_raw"), (png, tmp_path / "cal_png")):
+        assert cli(["calibrate", str(bag), *argv, "--square", repr(square), "--out",
+                    str(out)]) == 0
+    for name in ("left.yaml", "right.yaml"):
+        assert (tmp_path / "cal_png" / name).read_text() == (tmp_path / "cal_raw" /
+                                                              name).read_text()

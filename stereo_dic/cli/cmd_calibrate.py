@@ -50,8 +50,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="always estimate k3 (and k4-k6)")
     parser.add_argument("--fix-k2", action="store_true",
                         help="also hold k2 at 0 (default: estimated)")
-    parser.add_argument("--left-topic", default=None, help="default /stereo/left/image_raw")
-    parser.add_argument("--right-topic", default=None, help="default /stereo/right/image_raw")
+    for side in ("left", "right"):
+        parser.add_argument(f"--{side}-topic", default=None,
+                            help=f"default /stereo/{side}/image_raw (or its /compressed)")
     parser.add_argument("--min-views", type=int, default=8,
                         help="fewest good views to calibrate (default 8)")
     parser.add_argument("--min-coverage-distance", type=float, default=0.05,
@@ -74,8 +75,9 @@ def run(args: argparse.Namespace) -> int:
     # Imported here so `stereo-dic --help` stays fast.
     from stereo_dic.core.calibration.calibrator import Calibrator
     from stereo_dic.core.calibration.targets import TargetSpec
+    from stereo_dic.nodes.inputs import inspect_bag
     from stereo_dic.ros import bag as bag_io
-    from stereo_dic.ros import topics
+    from stereo_dic.ros.image import JPEG_WARNING
 
     check_out_dir(Path(args.out), overwrite=args.overwrite)
     target = TargetSpec(args.target, args.rows, args.cols, args.square, args.marker,
@@ -84,8 +86,11 @@ def run(args: argparse.Namespace) -> int:
                             min_views=args.min_views,
                             min_coverage_distance=args.min_coverage_distance,
                             fix_k3=args.fix_k3, fix_k2=args.fix_k2)
-    pairs = bag_io.iter_stereo_pairs(args.bag, left_topic=args.left_topic or topics.LEFT_IMAGE,
-                                     right_topic=args.right_topic or topics.RIGHT_IMAGE,
+    inputs = inspect_bag(args.bag, left_topic=args.left_topic, right_topic=args.right_topic,
+                         mode="stereo")  # raw or compressed images, the JPEG warning
+    for topic in inputs.lossy:
+        print(f"warning: {JPEG_WARNING.format(topic=topic)}", file=sys.stderr)
+    pairs = bag_io.iter_stereo_pairs(args.bag, left_topic=inputs.left, right_topic=inputs.right,
                                      slop_s=args.slop)
     _add_views(calibrator, pairs, args)
     cov = calibrator.coverage()
@@ -115,10 +120,11 @@ def _add_views(calibrator, pairs, args: argparse.Namespace) -> None:
     """Offer every pair to the calibrator; give up after ``EARLY_STOP_PAIRS`` pairs in which
     the target was seen by neither camera (unless --scan-all)."""
     from stereo_dic.errors import CalibrationError
-    from stereo_dic.ros.image import image_to_gray
+    from stereo_dic.ros.image import as_image, image_to_gray
     seen = False
     for count, (stamp_ns, left_msg, right_msg) in enumerate(pairs, start=1):
-        result = calibrator.add_view(image_to_gray(left_msg), image_to_gray(right_msg),
+        result = calibrator.add_view(image_to_gray(as_image(left_msg)),
+                                     image_to_gray(as_image(right_msg)),
                                      label=f"stamp {stamp_ns}")
         if not args.quiet:
             _print_view(result)

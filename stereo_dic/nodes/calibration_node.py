@@ -28,7 +28,13 @@ from stereo_dic.core.calibration.targets import TargetSpec
 from stereo_dic.errors import StereoDicError
 from stereo_dic.nodes.common import IMAGE_QOS, LATCHED_QOS, RESULT_QOS, DicNode
 from stereo_dic.nodes.parameters import ParamSpec
-from stereo_dic.ros.image import array_to_image, image_to_gray, stamp_to_ns
+from stereo_dic.ros.image import (
+    IMAGE_TRANSPORTS,
+    ImageTransports,
+    array_to_image,
+    image_to_gray,
+    stamp_to_ns,
+)
 from stereo_dic.ros.sync import AUTO_SLOP, SYNC_SLOP_TEXT, StereoSynchronizer
 
 TARGET_KINDS = ("chessboard", "charuco", "circles", "acircles")
@@ -81,8 +87,11 @@ class CalibrationNode(DicNode):
         self._pairs_seen = 0
         self.last_view = None
         self.sync = StereoSynchronizer(self.on_pair, slop_s=p["sync_slop"])
-        self.add_input("left/image_raw", Image, self.sync.add_left, IMAGE_QOS, adaptive=True)
-        self.add_input("right/image_raw", Image, self.sync.add_right, IMAGE_QOS, adaptive=True)
+        for side, add in (("left", self.sync.add_left), ("right", self.sync.add_right)):
+            images = ImageTransports(f"{side}/image_raw", add, self.notice)
+            for suffix, kind in IMAGE_TRANSPORTS:  # raw or compressed, whichever comes
+                self.add_input(f"{side}/image_raw{suffix}", kind, images, IMAGE_QOS,
+                               adaptive=True)
         self.add_output("calibration/overlay", Image, RESULT_QOS)
         self.add_output("left/camera_info", CameraInfo, LATCHED_QOS)
         self.add_output("right/camera_info", CameraInfo, LATCHED_QOS)

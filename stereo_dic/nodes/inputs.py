@@ -6,7 +6,10 @@ error naming the image topics found (a right camera recorded as ``right/image_re
 quietly turn the job into 2D DIC in pixels); otherwise it is a 2D job. ``--left-topic`` /
 ``--right-topic`` name the bag's topics, which are delivered under the graph's fixed names
 (``BagInputs.rename``), each camera's camera_info being the ``camera_info`` beside its images
-(the image_transport convention).
+(the image_transport convention). A camera recorded as sensor_msgs/CompressedImage
+(``<camera>/image_raw/compressed``, found by default when ``image_raw`` is absent) is delivered
+as the graph's ``<camera>/image_raw/compressed``, which the nodes decode; a JPEG one is named
+in the job's line with a warning (lossy compression biases DIC).
 
 ``PairLedger`` keeps the stamps of the images delivered and, after the run, tells why each
 pair that gave no result was lost: a repeated stamp, a stamp older than the one before (a
@@ -24,6 +27,9 @@ from stereo_dic.ros import topics
 from stereo_dic.ros.sync import pair_stamps
 
 IMAGE_TYPE = "sensor_msgs/msg/Image"
+COMPRESSED_TYPE = "sensor_msgs/msg/CompressedImage"
+IMAGE_TYPES = (IMAGE_TYPE, COMPRESSED_TYPE)
+COMPRESSED = "/compressed"  # image_transport's topic of a camera's compressed images
 INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 MODES = ("auto", "stereo", "2d")
 
@@ -49,6 +55,7 @@ class BagInputs:
     right_info: str
     present: dict[str, tuple[str, int]]
     rename: dict[str, str] = field(default_factory=dict)
+    lossy: tuple[str, ...] = ()  # JPEG image topics
 
     def count(self, topic: str | None) -> int:
         return self.present.get(topic, ("", 0))[1] if topic else 0
@@ -78,16 +85,20 @@ class BagInputs:
         if not self.stereo:
             unit = f"metres ({scale:g} m/px)" if scale != 1.0 else "pixels"
             return (f"2D DIC job (one camera: {self.left}, {self.count(self.left)} frames); "
-                    f"results in {unit}")
+                    f"results in {unit}{self._lossy_warning()}")
         cal = calibration_dir or f"the bag's {self.left_info} and {self.right_info}"
         return (f"stereo DIC job: {self.left} + {self.right}, {self.pairs} pairs; "
-                f"calibration from {cal}")
+                f"calibration from {cal}{self._lossy_warning()}")
+
+    def _lossy_warning(self) -> str:
+        from stereo_dic.ros.image import JPEG_WARNING
+        return "".join("\nwarning: " + JPEG_WARNING.format(topic=t) for t in self.lossy)
 
 
 def camera_info_topic(image_topic: str) -> str:
     """The camera_info beside an image topic (``/cam/right/image_rect`` -> ``/cam/right/
-    camera_info``)."""
-    return f"{image_topic.rsplit('/', 1)[0]}/camera_info"
+    camera_info``; ``/cam/right/image_raw/compressed`` -> ``/cam/right/camera_info``)."""
+    return f"{image_topic.removesuffix(COMPRESSED).rsplit('/', 1)[0]}/camera_info"
 
 
 def inspect_bag(bag: str | Path, namespace: str = topics.NAMESPACE, *,
@@ -101,9 +112,9 @@ def inspect_bag(bag: str | Path, namespace: str = topics.NAMESPACE, *,
         raise InputError("--right-topic names a second camera, --mode 2d asks for one; "
                          "drop one of them")
     present = bag_topics(bag)
-    left = left_topic or topics.absolute(topics.REL_LEFT_IMAGE, namespace)
-    right = right_topic or topics.absolute(topics.REL_RIGHT_IMAGE, namespace)
-    images = sorted(t for t, (kind, _) in present.items() if kind == IMAGE_TYPE)
+    left = left_topic or _default_image(present, topics.REL_LEFT_IMAGE, namespace)
+    right = right_topic or _default_image(present, topics.REL_RIGHT_IMAGE, namespace)
+    images = sorted(t for t, (kind, _) in present.items() if kind in IMAGE_TYPES)
     found = (f"its image topics: {', '.join(images)}" if images else
              f"it has no image topic, only: {', '.join(sorted(present)) or 'nothing'}")
     if left not in present:
@@ -112,7 +123,32 @@ def inspect_bag(bag: str | Path, namespace: str = topics.NAMESPACE, *,
     if present[left][1] == 0:
         raise BagError(f"bag {bag} has no message on {left}")
     stereo = _is_stereo(bag, present, left, right, found, mode=mode, named=bool(right_topic))
-    return _inputs(present, left, right if stereo else None, namespace)
+    inputs = _inputs(present, left, right if stereo else None, namespace)
+    return _with_lossy(bag, inputs)
+
+
+def _default_image(present: dict, relative: str, namespace: str) -> str:
+    """``<ns>/<camera>/image_raw``, or its compressed topic when only that was recorded."""
+    raw = topics.absolute(relative, namespace)
+    compressed = raw + COMPRESSED
+    if raw not in present and present.get(compressed, ("", 0))[0] == COMPRESSED_TYPE:
+        return compressed
+    return raw
+
+
+def _with_lossy(bag, inputs: BagInputs) -> BagInputs:
+    """``inputs`` naming its JPEG topics (their first message tells)."""
+    from dataclasses import replace
+
+    from stereo_dic.ros.bag import read_messages
+    from stereo_dic.ros.image import is_lossy
+    lossy = []
+    for topic in inputs.image_topics:
+        if inputs.present[topic][0] == COMPRESSED_TYPE:
+            first = next(iter(read_messages(bag, [topic])), None)
+            if first is not None and is_lossy(first[2]):
+                lossy.append(topic)
+    return replace(inputs, lossy=tuple(lossy)) if lossy else inputs
 
 
 def _is_stereo(bag, present: dict, left: str, right: str, found: str, *, mode: str,
@@ -124,7 +160,7 @@ def _is_stereo(bag, present: dict, left: str, right: str, found: str, *, mode: s
     if mode == "stereo" or named:
         raise BagError(f"bag {bag} has no message on {right}; {found}; name the right "
                        "camera's with --right-topic")
-    images = [t for t, (kind, n) in present.items() if kind == IMAGE_TYPE and n and t != left]
+    images = [t for t, (kind, n) in present.items() if kind in IMAGE_TYPES and n and t != left]
     infos = [t for t, (kind, n) in present.items() if kind == INFO_TYPE and n]
     why = (f"a second image topic ({images[0]})" if images else
            f"two cameras' camera_info ({', '.join(sorted(infos))})" if len(infos) >= 2 else "")
@@ -142,9 +178,13 @@ def _inputs(present: dict, left: str, right: str | None, namespace: str) -> BagI
                 "right_info": topics.absolute(topics.REL_RIGHT_INFO, namespace)}
     left_info = camera_info_topic(left)
     right_info = camera_info_topic(right or ns_topic["right"])
-    rename = {left: ns_topic["left"], left_info: ns_topic["left_info"]}
+
+    def graph_name(topic: str, side: str) -> str:  # the nodes subscribe both transports
+        compressed = present[topic][0] == COMPRESSED_TYPE
+        return ns_topic[side] + (COMPRESSED if compressed else "")
+    rename = {left: graph_name(left, "left"), left_info: ns_topic["left_info"]}
     if right is not None:
-        rename.update({right: ns_topic["right"], right_info: ns_topic["right_info"]})
+        rename.update({right: graph_name(right, "right"), right_info: ns_topic["right_info"]})
     return BagInputs(right is not None, left, right, left_info, right_info, present, rename)
 
 

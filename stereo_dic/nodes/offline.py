@@ -557,8 +557,10 @@ def _deliver_bag(g: OfflineGraph, bag, inputs: BagInputs, recorder: _Recorder,
                     if max_pairs is not None and lefts >= max_pairs:
                         break
                     lefts += 1
-                    if lefts == 1 and writer is not None:
-                        writer.write(name, msg, stamp_to_ns(msg.header.stamp))  # reference
+                    if lefts == 1 and writer is not None:  # the reference, as a raw Image
+                        from stereo_dic.ros.image import as_image
+                        writer.write(name.removesuffix("/compressed"), as_image(msg),
+                                     stamp_to_ns(msg.header.stamp))
                 ledger.add(side, stamp_to_ns(msg.header.stamp))
             g.deliver(name, msg)
             if writer is not None:

@@ -64,6 +64,8 @@ from stereo_dic.nodes.common import (
 from stereo_dic.nodes.parameters import ParamSpec, odd
 from stereo_dic.ros import topics
 from stereo_dic.ros.image import (
+    IMAGE_TRANSPORTS,
+    ImageTransports,
     array_to_image,
     check_image,
     image_to_gray,
@@ -352,8 +354,11 @@ class StereoNode(DicNode):
 
         self.add_input(topics.REL_LEFT_REFERENCE, PointCloud2, self.on_left_reference, TILES_QOS)
         for side in SIDES:
-            self.add_input(topics.image(side), Image, lambda m, s=side: self.on_image(s, m),
-                           IMAGE_QOS, adaptive=True)
+            images = ImageTransports(topics.image(side), lambda m, s=side: self.on_image(s, m),
+                                     self.notice)
+            for suffix, kind in IMAGE_TRANSPORTS:  # raw or compressed, whichever comes
+                self.add_input(topics.image(side) + suffix, kind, images, IMAGE_QOS,
+                               adaptive=True)
             self.add_input(topics.camera_info(side), CameraInfo,
                            lambda m, s=side: self.on_camera_info(s, m), CAMERA_INFO_QOS,
                            adaptive=True)

@@ -52,7 +52,14 @@ from stereo_dic.nodes.common import (
 )
 from stereo_dic.nodes.parameters import ParamSpec, odd, settings_from, specs_from_dataclass
 from stereo_dic.ros import topics
-from stereo_dic.ros.image import check_image, image_to_gray, ns_to_stamp, stamp_to_ns
+from stereo_dic.ros.image import (
+    IMAGE_TRANSPORTS,
+    ImageTransports,
+    check_image,
+    image_to_gray,
+    ns_to_stamp,
+    stamp_to_ns,
+)
 
 PREFIX = "tracker."
 MODES = ("stereo", "2d")
@@ -207,7 +214,9 @@ class TrackerNode(DicNode):
 
         self.warm_up(self.settings(), given_points=self.camera == "right")
         cam = self.camera
-        self.add_input(f"{cam}/image_raw", Image, self.on_image, IMAGE_QOS, adaptive=True)
+        images = ImageTransports(f"{cam}/image_raw", self.on_image, self.notice)
+        for suffix, kind in IMAGE_TRANSPORTS:  # raw or compressed, whichever comes
+            self.add_input(f"{cam}/image_raw{suffix}", kind, images, IMAGE_QOS, adaptive=True)
         self.add_output(f"{cam}/dic/track", PointCloud2, RESULT_QOS)
         if self.mode == "stereo":
             self.add_input(topics.reference_image(cam), Image, self.on_reference_image,

@@ -14,6 +14,7 @@ from __future__ import annotations
 import array
 import io
 import sys
+import warnings
 from dataclasses import dataclass
 
 import cv2
@@ -232,8 +233,13 @@ def compressed_size(data: bytes) -> tuple[int, int]:
     from PIL import Image as PilImage
     from PIL import UnidentifiedImageError
     try:
-        with PilImage.open(io.BytesIO(data)) as header:
-            return int(header.width), int(header.height)
+        with warnings.catch_warnings():  # Pillow warns above 89 Mpx; our limit is checked next
+            warnings.simplefilter("ignore", PilImage.DecompressionBombWarning)
+            with PilImage.open(io.BytesIO(data)) as header:
+                return int(header.width), int(header.height)
+    except PilImage.DecompressionBombError as exc:
+        raise MessageConversionError(f"compressed image exceeds the limit of decodable "
+                                     f"sizes: {exc}") from None
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
         raise MessageConversionError(f"compressed image is not a PNG, TIFF or JPEG file "
                                      f"({' '.join(str(exc).split())[:120]})") from None
@@ -260,3 +266,49 @@ def decompress_image(msg: CompressedImage, *, max_pixels: int = DEFAULT_MAX_PIXE
     out = array_to_image(pixels, None if pixels.dtype != np.float32 else "32FC1")
     out.header = msg.header
     return out
+
+
+def as_image(msg: Image | CompressedImage) -> Image:
+    """An Image of either message (a CompressedImage decoded)."""
+    return decompress_image(msg) if isinstance(msg, CompressedImage) else msg
+
+
+#: a camera's image topics a node subscribes: (suffix of ``<camera>/image_raw``, type), the
+#: raw image and image_transport's compressed one
+IMAGE_TRANSPORTS: tuple[tuple[str, type], ...] = (("", Image), ("/compressed", CompressedImage))
+COMPRESSED_SUFFIX = "/compressed"
+#: what the JPEG warning says it costs (docs/ros-plumbing.md, benchmarks/bench_compressed.py)
+JPEG_WARNING = ("{topic}: JPEG (lossy) images: compression artefacts bias DIC (synthetic "
+                "bench, quality 95: image displacements 0.002 px RMS / 0.009 px max, 3D "
+                "displacements 0.6 um RMS / 7 um max off the lossless results; "
+                "docs/ros-plumbing.md); record PNG or TIFF (lossless)")
+
+
+class ImageTransports:
+    """One camera's images by either transport, as raw Images for ``on_image``.
+
+    Subscribed to ``<camera>/image_raw`` and ``<camera>/image_raw/compressed`` (a driver with
+    image_transport may publish both): the transport of the first message that arrives is
+    used, the other one's messages are ignored, so no frame comes twice. A JPEG stream is
+    accepted with one warning through ``warn``; an undecodable payload raises
+    ``MessageConversionError`` (the node rejects and counts it)."""
+
+    def __init__(self, topic: str, on_image, warn) -> None:
+        self.topic = topic
+        self._on_image, self._warn = on_image, warn
+        self.chosen: type | None = None
+        self.ignored = 0  # messages of the other transport
+        self._lossy_warned = False
+
+    def __call__(self, msg: Image | CompressedImage) -> None:
+        kind = type(msg)
+        if self.chosen is None:
+            self.chosen = kind
+        if kind is not self.chosen:
+            self.ignored += 1
+            return
+        if isinstance(msg, CompressedImage):
+            if is_lossy(msg) and not self._lossy_warned:
+                self._lossy_warned = True
+                self._warn(JPEG_WARNING.format(topic=f"{self.topic}{COMPRESSED_SUFFIX}"))
+        self._on_image(as_image(msg))
