@@ -22,12 +22,13 @@ RIGHT_DISTORTION = (-0.07, 0.10, -1e-4, 2e-4, 0.0)
 
 def default_rig(width: int = 1024, height: int = 768, *, distance: float = 0.5,
                 stereo_angle_deg: float = 25.0, field_width: float = 0.13,
-                distortion: bool = True) -> StereoRig:
+                distortion: bool = True, skew: float = 0.0) -> StereoRig:
     """Two cameras ``distance`` (m) from the origin seeing about ``field_width`` (m) across.
 
     The focal length follows from the field of view (about 4800 px for 1024 px at the
     defaults, a 25 mm lens on 5 um pixels); the two cameras differ slightly in focal length,
-    principal point and distortion, as real ones do.
+    principal point and distortion, as real ones do. ``skew``: K[0][1] of both cameras (px),
+    as calibrations that estimate it deliver (the right camera's is 0.8 times the left's).
     """
     if width < 16 or height < 16 or distance <= 0 or field_width <= 0:
         raise InputError("default_rig needs an image of at least 16 x 16 px and positive sizes")
@@ -36,10 +37,11 @@ def default_rig(width: int = 1024, height: int = 768, *, distance: float = 0.5,
     half = math.radians(stereo_angle_deg) / 2
     fx = width * distance / field_width
     cams = []
-    for side, sign, df, dc, dist in (("left", -1, 1.0, (3.1, -2.3), LEFT_DISTORTION),
-                                     ("right", 1, 1.004, (-2.2, 1.7), RIGHT_DISTORTION)):
+    for side, sign, df, dc, dist, s in (
+            ("left", -1, 1.0, (3.1, -2.3), LEFT_DISTORTION, skew),
+            ("right", 1, 1.004, (-2.2, 1.7), RIGHT_DISTORTION, 0.8 * skew)):
         f = fx * df
-        K = np.array([[f, 0.0, (width - 1) / 2 + dc[0] * width / 1024],
+        K = np.array([[f, s, (width - 1) / 2 + dc[0] * width / 1024],
                       [0.0, f * 1.0003, (height - 1) / 2 + dc[1] * width / 1024],
                       [0.0, 0.0, 1.0]])
         center = distance * np.array([sign * math.sin(half), 0.0, math.cos(half)])

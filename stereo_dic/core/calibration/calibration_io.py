@@ -95,6 +95,10 @@ def validate_record(record: CameraRecord, *, source: str = "camera calibration")
     if fx <= 0 or fy <= 0:
         raise InputError(f"{source}: K (camera_matrix) has focal lengths fx={fx}, fy={fy}; "
                          "they must be positive: write the camera's calibration there")
+    K = record.K
+    if np.abs(K[[1, 2, 2], [0, 0, 1]]).max() > 1e-9 or abs(K[2, 2] - 1) > 1e-9:
+        raise InputError(f"{source}: K (camera_matrix) {K.ravel().tolist()} is not "
+                         "[fx, s, cx, 0, fy, cy, 0, 0, 1] (s: skew, may be non-zero)")
 
 
 # -- CameraModel / StereoRig <-> records --------------------------------------------------

@@ -3,7 +3,12 @@
 Conventions (shared by every module, see ../shared/INTERFACE.md):
 - image coordinates in pixels, (0, 0) at the centre of the top-left pixel, x right, y down;
 - a camera's pose is (R, t) mapping world points into its optical frame: X_cam = R X_world + t;
-- a stereo rig is given in the left optical frame: X_right = R X_left + T (OpenCV stereoCalibrate).
+- a stereo rig is given in the left optical frame: X_right = R X_left + T (OpenCV stereoCalibrate);
+- K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]] applied to the distorted normalised coordinates
+  (x_d, y_d): u = fx x_d + s y_d + cx, v = fy y_d + cy, the pinhole model of ROS CameraInfo
+  and of calibrations that estimate the skew s. OpenCV's projectPoints and undistortPoints
+  read only fx, fy, cx, cy; with s != 0 the skew is applied around them here, so it is used
+  wherever K is (docs/calibration.md).
 """
 from __future__ import annotations
 
@@ -72,12 +77,19 @@ class CameraModel:
         object.__setattr__(self, "t", _as_matrix(self.t, (3,)))
         if self.K[0, 0] <= 0 or self.K[1, 1] <= 0:
             raise ValueError("focal lengths must be positive")
+        if np.abs(self.K[[1, 2, 2], [0, 0, 1]]).max() > 1e-9 or abs(self.K[2, 2] - 1) > 1e-9:
+            raise ValueError("K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
         if self.width <= 0 or self.height <= 0:
             raise ValueError("image size must be positive")
 
     @property
     def distortion_model(self) -> str:
         return "rational_polynomial" if self.dist.size > 5 else "plumb_bob"
+
+    @property
+    def skew(self) -> float:
+        """K[0][1]: the skew of the pixel axes (0 for most cameras)."""
+        return float(self.K[0, 1])
 
     @property
     def center(self) -> np.ndarray:
@@ -96,7 +108,11 @@ class CameraModel:
         pts = np.asarray(points_world, dtype=np.float64)
         flat = pts.reshape(-1, 3)
         rvec = rotation_vector(self.R)
-        uv, _ = cv2.projectPoints(flat, rvec, self.t, self.K, self.dist)
+        if self.skew == 0.0:
+            uv, _ = cv2.projectPoints(flat, rvec, self.t, self.K, self.dist)
+        else:  # distorted normalised coordinates, then the full K
+            xd, _ = cv2.projectPoints(flat, rvec, self.t, np.eye(3), self.dist)
+            uv = xd.reshape(-1, 2) @ self.K[:2, :2].T + self.K[:2, 2]
         return uv.reshape(pts.shape[:-1] + (2,))
 
     def undistort_normalized(self, pixels: np.ndarray) -> np.ndarray:
@@ -104,7 +120,13 @@ class CameraModel:
         px = np.asarray(pixels, dtype=np.float64)
         flat = px.reshape(-1, 1, 2)
         criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-        out = cv2.undistortPoints(flat, self.K, self.dist, None, np.eye(3), np.eye(3), criteria)
+        K = self.K
+        if self.skew != 0.0:  # K^-1 with the skew, then the distortion alone
+            yd = (flat[..., 1] - K[1, 2]) / K[1, 1]
+            xd = (flat[..., 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+            flat, K = np.stack([xd, yd], axis=-1), np.eye(3)
+            criteria = (criteria[0], criteria[1], criteria[2] / self.K[0, 0])
+        out = cv2.undistortPoints(flat, K, self.dist, None, np.eye(3), np.eye(3), criteria)
         return out.reshape(px.shape)
 
     def undistort_pixels(self, pixels: np.ndarray) -> np.ndarray:

@@ -146,6 +146,7 @@ def planar_parameters(rig: StereoRig, plane_R, plane_t, *, tolerance_deg: float 
         "roll_deg": roll,
         "aspect_ratio_fy_fx": [float(c.K[1, 1] / c.K[0, 0]) for c in cams],
         "max_distortion_px": [_max_distortion_px(c) for c in cams],
+        "skew": [c.skew for c in cams],  # K[0][1]: the closed form has no skew (PlanarCheck)
     }
     angle_dev = max(abs(math.degrees(a - b)) for a, b in
                     zip(actual_alpha, (alpha1, alpha2), strict=True))
@@ -157,7 +158,9 @@ def planar_parameters(rig: StereoRig, plane_R, plane_t, *, tolerance_deg: float 
         f"optical axes meet the plane {alignment['axis_miss_on_plane_m'] * 1e3:.2f} mm apart; "
         f"cameras {abs(q[0][1]) * 1e3:.2f} / {abs(q[1][1]) * 1e3:.2f} mm out of the XZ plane; "
         f"roll {roll[0]:.2f} / {roll[1]:.2f} deg; axis angle off the model by {angle_dev:.3f} "
-        f"deg; distortion up to {max(alignment['max_distortion_px']):.1f} px ignored")
+        f"deg; distortion up to {max(alignment['max_distortion_px']):.1f} px ignored"
+        + (f"; skew {alignment['skew'][0]:.4g} / {alignment['skew'][1]:.4g} ignored"
+           if any(alignment["skew"]) else ""))
     return PlanarRigParameters(
         m1=m1, m2=m2, c1=c1, c2=c2, l1=l1, l2=l2, alpha1=alpha1, alpha2=alpha2,
         principal_point1=(float(cams[0].K[0, 2]), float(cams[0].K[1, 2])),
@@ -228,7 +231,8 @@ class PlanarCheck:
                 f"{abs(a['out_of_xz_plane_m'][0]) * 1e3:.3g} / "
                 f"{abs(a['out_of_xz_plane_m'][1]) * 1e3:.3g} mm out of the XZ plane, roll "
                 f"{a['roll_deg'][0]:.3g} / {a['roll_deg'][1]:.3g} deg, distortion up to "
-                f"{max(a['max_distortion_px']):.3g} px")
+                f"{max(a['max_distortion_px']):.3g} px"
+                + (f", skew {a['skew'][0]:.3g} / {a['skew'][1]:.3g}" if any(a["skew"]) else ""))
 
     def to_dict(self) -> dict:
         """Flat: one number (or a pair of them, per camera) per key."""
