@@ -281,4 +281,8 @@
     sync_slop: -1.0
     # offer only every n-th pair to the detector (CPU)
     every_nth: 1
+    # where a calibration goes: auto = to the camera drivers' <camera>/set_camera_info when both offer it (on ~/save), else published on <camera>/camera_info by this node; publish = always the latter (one of: auto, publish)
+    store_calibration: auto
+    # also send each successful ~/calibrate to the drivers' set_camera_info at once (default: on ~/save)
+    store_on_calibrate: false
 

@@ -6,8 +6,16 @@ within ``sync_slop``, by default half the frame period), offers each pair to the
 ``calibration/overlay`` (rgb8: the detected target points and the coverage). Services
 (std_srvs/Trigger): ``~/calibrate`` (run the calibration, publish the result), ``~/save``
 (write left.yaml, right.yaml, report.json to ``output_dir``), ``~/reset`` (forget the views).
-Publishes ``left/camera_info`` and ``right/camera_info`` transient local: at start from
-``calibration_dir`` if it holds a saved calibration, then after each calibrate.
+
+Where the calibration goes follows ROS's calibration convention (``store_calibration: auto``):
+when both camera drivers offer ``<camera>/set_camera_info`` (sensor_msgs/srv/SetCameraInfo),
+``~/save`` (and, with ``store_on_calibrate``, each successful calibrate) sends it to them;
+they keep it and publish it on their camera_info, the graph's one calibration source. Without
+such drivers (or with ``store_calibration: publish``) the node publishes ``left/camera_info``
+and ``right/camera_info`` itself (transient local) after each calibrate; its publishers exist
+only then, so a driver's camera_info is never doubled by an idle one. At start a saved
+calibration in ``calibration_dir`` is published that way. The node's status on
+``/diagnostics`` says where the calibration went.
 
 Target detection and the bundle adjustment run on the node's worker thread: images keep being
 received meanwhile (a pair that waited while a view was detected is dropped and counted, the
@@ -21,6 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.srv import SetCameraInfo
 from std_srvs.srv import Trigger
 
 from stereo_dic.core.calibration.calibrator import CalibrationSettings, Calibrator
@@ -39,6 +48,8 @@ from stereo_dic.ros.sync import AUTO_SLOP, SYNC_SLOP_TEXT, StereoSynchronizer
 
 TARGET_KINDS = ("chessboard", "charuco", "circles", "acircles")
 K3_CHOICES = {"auto": None, "free": False, "held": True}  # -> CalibrationSettings.fix_k3
+STORE_CHOICES = ("auto", "publish")
+SIDES = ("left", "right")
 
 
 def parameter_specs() -> list[ParamSpec]:
@@ -67,6 +78,12 @@ def parameter_specs() -> list[ParamSpec]:
                   "report.json"),
         ParamSpec("sync_slop", AUTO_SLOP, SYNC_SLOP_TEXT, -1.0, 1.0, read_only=True),
         ParamSpec("every_nth", 1, "offer only every n-th pair to the detector (CPU)", 1, 1000),
+        ParamSpec("store_calibration", "auto", "where a calibration goes: auto = to the camera "
+                  "drivers' <camera>/set_camera_info when both offer it (on ~/save), else "
+                  "published on <camera>/camera_info by this node; publish = always the latter",
+                  choices=STORE_CHOICES),
+        ParamSpec("store_on_calibrate", False, "also send each successful ~/calibrate to the "
+                  "drivers' set_camera_info at once (default: on ~/save)"),
     ]
 
 
@@ -93,8 +110,10 @@ class CalibrationNode(DicNode):
                 self.add_input(f"{side}/image_raw{suffix}", kind, images, IMAGE_QOS,
                                adaptive=True)
         self.add_output("calibration/overlay", Image, RESULT_QOS)
-        self.add_output("left/camera_info", CameraInfo, LATCHED_QOS)
-        self.add_output("right/camera_info", CameraInfo, LATCHED_QOS)
+        # the camera_info publishers are made when this node publishes a calibration itself
+        self._info_clients = {side: self.create_client(SetCameraInfo, f"{side}/set_camera_info")
+                              for side in SIDES}
+        self.stored_in = ""  # where the last calibration went, in words
         self.create_service(Trigger, "~/calibrate", self._service(self.calibrate))
         self.create_service(Trigger, "~/save", self._service(self.save))
         self.create_service(Trigger, "~/reset", self._service(self.reset))
@@ -164,9 +183,12 @@ class CalibrationNode(DicNode):
             self.notice(self.health.state)
             return
         self.calibration = outcome
-        self._publish_rig(outcome.rig)
+        driver = self._drivers_offer_service()
+        where = (self._store(outcome.rig) if self.params["store_on_calibrate"] or not driver
+                 else "~/save sends it to the camera drivers' set_camera_info")
         rms = outcome.report.get("rms_px", {})
-        self.health.state = f"calibrated from {len(self.calibrator.views)} views; rms_px {rms}"
+        self.health.state = (f"calibrated from {len(self.calibrator.views)} views; rms_px {rms}; "
+                             f"{where}")
         self.get_logger().info(self.health.state)
 
     def save(self) -> str:
@@ -176,13 +198,54 @@ class CalibrationNode(DicNode):
             raise StereoDicError("nothing to save: call ~/calibrate first")
         out = self.params["output_dir"]
         self.calibration.save(out)
-        return f"saved left.yaml, right.yaml and report.json in {out}"
+        where = self._store(self.calibration.rig)
+        self.health.state = f"saved in {out}; {where}"
+        return f"saved left.yaml, right.yaml and report.json in {out}; {where}"
 
     def reset(self) -> str:
         if self.calibrating:
             raise StereoDicError("a calibration is running; reset when it has finished")
         self.worker.submit("reset", self.calibrator.reset)
         return "views cleared"
+
+    # ------------------------------------------------------------------ the calibration's home
+    def _drivers_offer_service(self) -> bool:
+        return self.params["store_calibration"] == "auto" and all(
+            client.service_is_ready() for client in self._info_clients.values())
+
+    def _store(self, rig) -> str:
+        """The calibration to the drivers' set_camera_info, or published here; says where."""
+        if not self._drivers_offer_service():
+            self._publish_rig(rig)
+            why = ("store_calibration: publish" if self.params["store_calibration"] ==
+                   "publish" else "no camera driver offers <camera>/set_camera_info")
+            self.stored_in = f"published on <camera>/camera_info by this node ({why})"
+            return self.stored_in
+        from stereo_dic.ros.camera_info import stereo_camera_infos
+        self.infos = stereo_camera_infos(rig)
+        for side, msg in zip(SIDES, self.infos, strict=True):
+            client = self._info_clients[side]
+            future = client.call_async(SetCameraInfo.Request(camera_info=msg))
+            future.add_done_callback(lambda f, s=side: self._stored(s, f))
+        names = " and ".join(self._service_name(side) for side in SIDES)
+        self.stored_in = f"sent to the camera drivers' {names}"
+        return self.stored_in
+
+    def _service_name(self, side: str) -> str:
+        return self.resolve_service_name(self._info_clients[side].srv_name)
+
+    def _stored(self, side: str, future) -> None:
+        """A driver's answer to set_camera_info."""
+        name = self._service_name(side)
+        error = future.exception()
+        response = None if error is not None else future.result()
+        if response is not None and response.success:
+            self.get_logger().info(f"{name}: calibration stored by the {side} camera driver")
+            return
+        why = error or (response.status_message if response is not None else "no answer")
+        self.notice(f"{name} refused the calibration ({why}); the driver keeps its old "
+                    "camera_info: check the driver's calibration URL, or set "
+                    "store_calibration: publish")
 
     def _publish_rig(self, rig) -> None:
         from stereo_dic.ros.camera_info import stereo_camera_infos
@@ -191,7 +254,10 @@ class CalibrationNode(DicNode):
         now = self.get_clock().now().to_msg()
         for side, msg in (("left", left), ("right", right)):
             msg.header.stamp = now
-            self.emit(f"{side}/camera_info", msg)
+            topic = f"{side}/camera_info"
+            if topic not in self.outputs:
+                self.add_output(topic, CameraInfo, LATCHED_QOS)
+            self.emit(topic, msg)
 
 
 def overlay_image(left: np.ndarray, right: np.ndarray, corners_left, corners_right,

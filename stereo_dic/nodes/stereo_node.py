@@ -324,6 +324,7 @@ class StereoNode(DicNode):
         self.rig = None
         self._infos: dict[str, CameraInfo] = {}
         self._info_keys: dict[str, tuple] = {}  # of the infos self.rig was built from
+        self._uncalibrated: set[str] = set()  # cameras whose camera_info has K all zero
         if self.params["calibration_dir"]:
             from stereo_dic.ros.camera_info import load_calibration_dir
             self.rig = load_calibration_dir(self.params["calibration_dir"])
@@ -395,7 +396,24 @@ class StereoNode(DicNode):
         sync = self.schedule.sync  # the pairing window and the cameras' stamp offsets
         extra = [*(extra or []), diagnostics.status(
             f"{self.health.name}/sync", diagnostics.OK, "stereo pairing", sync.values())]
+        if stamp is None:  # the once-a-second status: where the calibration comes from
+            extra.append(self._calibration_status())
         super().publish_health(extra, stamp)
+
+    def _calibration_status(self):
+        from stereo_dic.ros.camera_info import calibration_sources
+        warning = None
+        if self.params["calibration_dir"]:
+            source = f"calibration_dir {self.params['calibration_dir']}"
+        elif self.bus is not None:
+            source = "the input's camera_info"
+        else:
+            source, warning = calibration_sources(self, [topics.camera_info(s) for s in SIDES])
+            if warning:
+                self.get_logger().warning(warning, throttle_duration_sec=10.0)
+        return diagnostics.status(f"{self.health.name}/calibration",
+                                  diagnostics.WARN if warning else diagnostics.OK,
+                                  warning or source, {"source": source})
 
     def end_of_input(self) -> None:
         """The input ended (a bag): the images still waiting for a partner pair or are
@@ -440,6 +458,12 @@ class StereoNode(DicNode):
         if self.params["calibration_dir"]:
             return  # a calibration given by parameter wins over the topics
         from stereo_dic.ros import camera_info as infos
+        if infos.uncalibrated(msg):  # a driver without a calibration: none yet, no error
+            if self.rig is None:
+                self._uncalibrated.add(side)
+                self._show_state()
+            return
+        self._uncalibrated.discard(side)
         key = infos.calibration_key(msg)
         if self.rig is not None and self._info_keys.get(side) == key:
             self._infos[side] = msg
@@ -717,6 +741,10 @@ class StereoNode(DicNode):
         if self.rig is None:
             state = ("waiting for left/camera_info and right/camera_info (or the parameter "
                      "calibration_dir)")
+            if self._uncalibrated:
+                state += (": " + " and ".join(f"{s}/camera_info" for s in sorted(
+                    self._uncalibrated)) + " has K all zero, the camera driver has no "
+                          "calibration yet (calibrate the rig: docs/calibration.md)")
         elif self.phase == "choose" and self._trackers_missing():
             state = ("waiting for the trackers of " + ", ".join(self._trackers_missing()) +
                      f" (subscribers of <camera>/{topics.track_request('')[1:]})")

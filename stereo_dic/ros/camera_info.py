@@ -11,6 +11,7 @@ left camera and ``P[0, 3] = -fx' * baseline`` for the right one.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 from sensor_msgs.msg import CameraInfo
@@ -112,3 +113,28 @@ def save_calibration_dir(directory: str | Path, rig: StereoRig, *,
     left, right = cio.save_calibration_dir(directory, rig, alpha=alpha)
     return (camera_info_from_record(left, frame_id=LEFT_FRAME),
             camera_info_from_record(right, frame_id=RIGHT_FRAME))
+
+
+def uncalibrated(info: CameraInfo) -> bool:
+    """A camera_info of a driver that has no calibration: K all zero (ROS's convention for an
+    uncalibrated camera). That is no calibration yet, not a bad message."""
+    return not any(info.k)
+
+
+def calibration_sources(node, info_topics: Sequence[str]) -> tuple[str, str | None]:
+    """Who publishes each camera_info ``node`` subscribes (live graph), in words, and a
+    ``calibration_sources`` warning when a topic has more than one publisher (a driver and a
+    calibration node both publishing: the graph must use one calibration source)."""
+    found: dict[str, list[str]] = {}
+    for topic in info_topics:
+        name = node.resolve_topic_name(topic)
+        found[name] = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                              for i in node.get_publishers_info_by_topic(name)})
+    text = "; ".join(f"{t} from {', '.join(p) or 'no publisher yet'}" for t, p in found.items())
+    doubled = {t: p for t, p in found.items() if len(p) > 1}
+    if not doubled:
+        return text, None
+    return text, ("calibration_sources: " + "; ".join(
+        f"{t} has {len(p)} publishers ({', '.join(p)})" for t, p in doubled.items()) +
+        ": use one calibration source (the calibration node stores its result in drivers "
+        "that offer <camera>/set_camera_info; stop the other publisher otherwise)")

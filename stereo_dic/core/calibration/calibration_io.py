@@ -92,6 +92,10 @@ def validate_record(record: CameraRecord, *, source: str = "camera calibration")
         if not np.all(np.isfinite(getattr(record, key))):
             raise InputError(f"{source}: {key} holds non-finite values")
     fx, fy = record.K[0, 0], record.K[1, 1]
+    if not record.K.any():
+        raise InputError(f"{source}: K (camera_matrix) is all zero: the camera is not "
+                         "calibrated (what a driver without a calibration publishes); "
+                         "calibrate the rig (docs/calibration.md)")
     if fx <= 0 or fy <= 0:
         raise InputError(f"{source}: K (camera_matrix) has focal lengths fx={fx}, fy={fy}; "
                          "they must be positive: write the camera's calibration there")
