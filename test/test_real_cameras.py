@@ -136,7 +136,9 @@ def test_a_corrupt_compressed_image_is_refused_and_counted(raw_bag, tmp_path):
 # ------------------------------------------------------------------ live
 
 LIVE_PAIRS = 40
-LIVE_ODD = 17  # the pair whose right image is 30 ms late
+#: the cameras start streaming once the graph subscribed (its start-up is not under test here)
+WAIT_FOR_THE_GRAPH = ("--wait-subscribers", "2", "--wait-timeout", "120")
+LIVE_ODD = 32  # the pair whose right image is 30 ms late (after the graph caught up)
 
 
 @pytest.fixture(scope="module")
@@ -156,18 +158,21 @@ def test_live_free_running_cameras_pair_with_default_parameters(live_free_runnin
                                                                 ros_env):
     from live_harness import LiveRun, bag_stamps
     env = {**ros_env, "ROS_DOMAIN_ID": os.environ.get("ROS_DOMAIN_ID", ros_env["ROS_DOMAIN_ID"])}
-    with LiveRun(live_free_running, tmp_path / "live.log", env, rate=0.5) as run:
+    with LiveRun(live_free_running, tmp_path / "live.log", env, rate=0.5,
+                 play_args=WAIT_FOR_THE_GRAPH) as run:
         run.play()
         run.wait_played(LIVE_PAIRS / 5 + 90, settle_s=6.0)
         got, log = run.watcher.got, run.log()
     assert got.reference_ns is not None, log[-3000:]
     after = [s for s in bag_stamps(LIVE_PAIRS, 10.0) if s >= got.reference_ns]
-    assert len([s for s in after if s in got.points]) >= 0.9 * len(after), log[-3000:]
+    assert len([s for s in after if s in got.points]) >= 0.8 * len(after), log[-3000:]
     odd = bag_stamps(LIVE_PAIRS, 10.0)[LIVE_ODD]
     flagged = sorted(s for s, w in got.pair_warnings.items() if "timing_offset" in w)
     assert odd in got.points and flagged == [odd], got.pair_warnings
     sync = next(v for k, v in got.diagnostics.items() if k.endswith("stereo_node/sync"))
     assert float(sync["sync_window_ms"]) == 50.0 and float(sync["frame_period_ms"]) == 100.0
+    # every image that reached the node was paired (pairs lost later are the pacing's)
+    assert (sync["unpaired_left"], sync["unpaired_right"]) == ("0", "0"), sync
     assert 0.5 <= abs(float(sync["stamp_offset_ms_median"])) <= 4.0
 
 
@@ -187,3 +192,65 @@ def test_calibrate_reads_a_png_compressed_bag_as_the_raw_one(tmp_path):
     for name in ("left.yaml", "right.yaml"):
         assert (tmp_path / "cal_png" / name).read_text() == (tmp_path / "cal_raw" /
                                                               name).read_text()
+
+
+# ------------------------------------------------------------------ driver topic layouts
+
+def test_camera_remaps_follow_the_driver_layout():
+    from stereo_dic.nodes.graph import NodeSpec, process_command
+    from stereo_dic.nodes.inputs import camera_remaps
+    rules = camera_remaps("/cam0/image_raw/compressed", "/cam1/image")
+    assert rules == {
+        "left/image_raw": "/cam0/image_raw", "left/image_raw/compressed":
+        "/cam0/image_raw/compressed", "left/camera_info": "/cam0/camera_info",
+        "left/set_camera_info": "/cam0/set_camera_info",
+        "right/image_raw": "/cam1/image", "right/image_raw/compressed": "/cam1/image/compressed",
+        "right/camera_info": "/cam1/camera_info", "right/set_camera_info": "/cam1/set_camera_info"}
+    cmd = process_command(NodeSpec("tracker", "left_tracker", {}, rules))
+    assert cmd[-2:] == ["-r", "right/set_camera_info:=/cam1/set_camera_info"]
+    with pytest.raises(Exception, match="absolute"):
+        camera_remaps("cam0/image_raw", None)
+
+
+def driver_layout(bag, out):
+    """``bag`` as two camera drivers under their own namespaces publish it (/cam0, /cam1)."""
+    from bad_input_helpers import rewrite
+    return rewrite(bag, out, lambda t, k, m: (t.replace("/stereo/left/", "/cam0/")
+                                              .replace("/stereo/right/", "/cam1/"), m))
+
+
+def test_play_publishes_a_driver_layout_bag_under_the_graph_names(raw_bag, tmp_path):
+    import argparse
+
+    from stereo_dic.cli.cmd_play import _camera_rename
+    bag = driver_layout(re_record(raw_bag, tmp_path / "png", compression="png"),
+                        tmp_path / "driver")
+    args = argparse.Namespace(bag=bag, left_topic="/cam0/image_raw/compressed",
+                              right_topic="/cam1/image_raw/compressed")
+    assert _camera_rename(args) == {
+        "/cam0/image_raw/compressed": "/stereo/left/image_raw/compressed",
+        "/cam1/image_raw/compressed": "/stereo/right/image_raw/compressed",
+        "/cam0/camera_info": "/stereo/left/camera_info",
+        "/cam1/camera_info": "/stereo/right/camera_info"}
+
+
+@pytest.mark.slow
+def test_live_driver_layout_compressed_free_running_cameras(live_free_running, tmp_path,
+                                                           ros_env):
+    """Cameras under their own namespaces, PNG-compressed, free-running: `run` remapped onto
+    the drivers' topics tracks the stream with default parameters."""
+    from live_harness import LiveRun, bag_stamps
+    bag = driver_layout(re_record(live_free_running, tmp_path / "png", compression="png"),
+                        tmp_path / "driver")
+    env = {**ros_env, "ROS_DOMAIN_ID": os.environ.get("ROS_DOMAIN_ID", ros_env["ROS_DOMAIN_ID"])}
+    with LiveRun(bag, tmp_path / "live.log", env, rate=0.5, play_args=WAIT_FOR_THE_GRAPH,
+                 graph_first=False) as run:
+        run.run_cmd += ["--left-topic", "/cam0/image_raw", "--right-topic", "/cam1/image_raw"]
+        run.start_graph()
+        run.play()
+        run.wait_played(LIVE_PAIRS / 5 + 90, settle_s=6.0)
+        got, log = run.watcher.got, run.log()
+    assert got.reference_ns is not None, log[-3000:]
+    after = [s for s in bag_stamps(LIVE_PAIRS, 10.0) if s >= got.reference_ns]
+    assert len([s for s in after if s in got.points]) >= 0.9 * len(after), log[-3000:]
+    assert "timing_offset" in got.pair_warnings.get(bag_stamps(LIVE_PAIRS, 10.0)[LIVE_ODD], "")

@@ -5,7 +5,10 @@ with the reliability a camera driver would offer (``--reliability``, default rel
 data reliable, camera_info transient local (so nodes started later still get it). ``--rate``
 scales time, ``--loop`` repeats with stamps shifted past the previous pass (the nodes refuse
 stamps that go back in time). The player uses the Fast DDS profile for large images
-(``stereo_dic.ros.dds``) unless a profile is set in the environment.
+(``stereo_dic.ros.dds``) unless a profile is set in the environment. ``--left-topic`` /
+``--right-topic`` name a bag's camera topics in a driver's layout (``/cam0/image_raw``, raw or
+compressed, with the camera_info beside it), published under the graph's names as ``process``
+reads them (``nodes.inputs.inspect_bag``).
 """
 from __future__ import annotations
 
@@ -24,6 +27,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--namespace", default=None,
                         help="publish the bag's /stereo/... topics under this namespace "
                         "instead (e.g. /rig2)")
+    for side in ("left", "right"):
+        parser.add_argument(f"--{side}-topic", default=None,
+                            help=f"the bag's {side} camera image topic (e.g. /cam0/image_raw), "
+                            f"published as /stereo/{side}/image_raw with its camera_info")
     parser.add_argument("--wait-subscribers", type=int, default=0, metavar="N",
                         help="wait (up to --wait-timeout s) until every image topic has N "
                         "subscribers before playing")
@@ -48,12 +55,13 @@ def run(args: argparse.Namespace) -> int:
     missing = [t for t in names if t not in present]
     if missing:
         raise InputError(f"bag {args.bag} has no topic {', '.join(missing)}")
+    rename = _camera_rename(args)
     use_large_image_transport()
     rclpy.init(args=[])
     node = rclpy.create_node("stereo_dic_player")
     try:
         pubs = _publishers(node, {t: present[t][0] for t in names}, args.namespace,
-                           args.reliability)
+                           args.reliability, rename)
         _wait_for_subscribers(node, pubs, args.wait_subscribers, args.wait_timeout)
         time.sleep(args.start_delay)
         count, passes = 0, 0
@@ -74,13 +82,27 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _camera_rename(args: argparse.Namespace) -> dict[str, str]:
+    """Bag topic -> graph topic of the cameras named by --left-topic / --right-topic."""
+    if not (args.left_topic or args.right_topic):
+        return {}
+    from stereo_dic.nodes.inputs import inspect_bag
+    inputs = inspect_bag(args.bag, left_topic=args.left_topic, right_topic=args.right_topic,
+                         mode="stereo" if args.right_topic else "auto")
+    return {t: g for t, g in inputs.rename.items() if t in inputs.present}
+
+
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+
+
 def _publishers(node, types: dict[str, str], namespace: str | None,
-                reliability: str = "reliable") -> dict:
+                reliability: str = "reliable", rename: dict[str, str] | None = None) -> dict:
     from stereo_dic.ros import qos
     from stereo_dic.ros.bag import message_class
     from stereo_dic.ros.topics import NAMESPACE
 
     def renamed(topic: str) -> str:
+        topic = (rename or {}).get(topic, topic)
         if namespace and topic.startswith(NAMESPACE + "/"):
             return namespace.rstrip("/") + topic[len(NAMESPACE):]
         return topic
@@ -88,7 +110,7 @@ def _publishers(node, types: dict[str, str], namespace: str | None,
     def profile(topic: str, msgtype: str):
         if topic.endswith("camera_info"):
             return qos.latched_qos()
-        if msgtype == "sensor_msgs/msg/Image":
+        if msgtype in IMAGE_TYPES:
             return qos.publisher_qos(reliability)
         return qos.results_qos()
 
@@ -110,7 +132,7 @@ def _wait_for_subscribers(node, pubs: dict, n: int, timeout: float) -> None:
     if n <= 0:
         return
     from stereo_dic.errors import StereoDicError
-    images = [p for t, p in pubs.items() if t.endswith("image_raw")]
+    images = [p for t, p in pubs.items() if t.endswith(("image_raw", "image_raw/compressed"))]
     deadline = time.monotonic() + timeout
     while any(p.get_subscription_count() < n for p in images):
         if time.monotonic() > deadline:

@@ -19,6 +19,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also start calibration_node (views, ~/calibrate, camera_info)")
     parser.add_argument("--mono", action="store_true", help="2D DIC: left camera only")
     parser.add_argument("--namespace", default="/stereo")
+    for side in ("left", "right"):
+        parser.add_argument(f"--{side}-topic", default=None,
+                            help=f"the {side} camera driver's image topic (e.g. /cam0/image_raw;"
+                            " its camera_info beside it), remapped onto the graph's "
+                            f"{side}/image_raw")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -32,6 +37,11 @@ def run(args: argparse.Namespace) -> int:
     specs = (graph.mono_graph(tiles=args.tiles) if args.mono else
              graph.stereo_graph(tiles=args.tiles, calibration_dir=args.calibration,
                                 with_calibration_node=args.with_calibration_node))
+    from dataclasses import replace
+
+    from stereo_dic.nodes.inputs import camera_remaps
+    remaps = camera_remaps(args.left_topic, args.right_topic)
+    specs = [replace(s, remaps=remaps) for s in specs]
     if not args.processes:  # node processes check their params-file themselves
         nodes = catalog.graph_parameter_specs(s.name for s in specs)
         for problem in params_file_problems(doc, nodes, args.namespace):

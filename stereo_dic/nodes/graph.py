@@ -28,11 +28,17 @@ NODE_CLASSES = {"tracker": TrackerNode, "stereo": StereoNode, "strain": StrainNo
 
 @dataclass(frozen=True)
 class NodeSpec:
-    """One node of the graph: its kind, its name and the parameters the graph fixes."""
+    """One node of the graph: its kind, its name, the parameters the graph fixes and the
+    topic remaps (ROS remap rules ``from:=to``, e.g. ``left/image_raw:=/cam0/image_raw``)."""
 
     kind: str
     name: str
     params: Mapping[str, Any] = field(default_factory=dict)
+    remaps: Mapping[str, str] = field(default_factory=dict)
+
+
+def _remap_args(remaps: Mapping[str, str]) -> list[str]:
+    return [arg for rule in remaps.items() for arg in ("-r", ":=".join(rule))]
 
 
 def tracker_names(camera: str, tiles: int) -> list[str]:
@@ -90,8 +96,9 @@ def create_nodes(specs: Sequence[NodeSpec], *, context=None, params_file: str | 
     for spec in specs:
         fixed = dict((extra or {}).get(spec.name, {}))
         overrides = overrides_for(params, spec.name, namespace, {**fixed, **spec.params})
+        remaps = ["--ros-args", *_remap_args(spec.remaps)] if spec.remaps else None
         nodes.append(node_class(spec.kind)(name=spec.name, namespace=namespace, context=context,
-                                           parameter_overrides=overrides,
+                                           parameter_overrides=overrides, cli_args=remaps,
                                            use_global_arguments=False))
     return nodes
 
@@ -130,7 +137,7 @@ def process_command(spec: NodeSpec, *, params_file: str | None = None,
         cmd += ["--params-file", str(Path(params_file).resolve())]
     for key, value in spec.params.items():
         cmd += ["-p", f"{key}:={_param_text(value)}"]
-    return cmd
+    return cmd + _remap_args(spec.remaps)
 
 
 def _param_text(value: Any) -> str:

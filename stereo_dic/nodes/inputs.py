@@ -188,6 +188,25 @@ def _inputs(present: dict, left: str, right: str | None, namespace: str) -> BagI
     return BagInputs(right is not None, left, right, left_info, right_info, present, rename)
 
 
+def camera_remaps(left_topic: str | None, right_topic: str | None) -> dict[str, str]:
+    """ROS remap rules that take a live graph's camera topics to a driver's layout
+    (``--left-topic /cam0/image_raw``: ``left/image_raw``, its ``/compressed``, the
+    ``camera_info`` beside it and ``set_camera_info``), as ``process`` reads a bag's."""
+    rules: dict[str, str] = {}
+    for side, topic in (("left", left_topic), ("right", right_topic)):
+        if not topic:
+            continue
+        if not topic.startswith("/"):
+            raise InputError(f"--{side}-topic {topic!r}: give the absolute topic name "
+                             "(e.g. /cam0/image_raw)")
+        raw = topic.removesuffix(COMPRESSED)
+        beside = camera_info_topic(raw).rsplit("/", 1)[0]
+        rules.update({f"{side}/image_raw": raw, f"{side}/image_raw{COMPRESSED}": raw + COMPRESSED,
+                      f"{side}/camera_info": f"{beside}/camera_info",
+                      f"{side}/set_camera_info": f"{beside}/set_camera_info"})
+    return rules
+
+
 # ------------------------------------------------------------------------ camera_info
 
 def first_camera_infos(bag: str | Path, inputs: BagInputs) -> dict[str, Any]:
