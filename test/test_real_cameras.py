@@ -153,22 +153,31 @@ def live_free_running(tmp_path_factory):
     return re_record(folder / "raw", folder / "free", right_offsets_ms=offsets)
 
 
-@pytest.mark.slow
-def test_live_free_running_cameras_pair_with_default_parameters(live_free_running, tmp_path,
-                                                                ros_env):
+def _live_run(bag, tmp_path, ros_env, *run_args: str):
+    """`run` (with ``run_args``) and `play` of ``bag`` in this test's ROS domain; checks that
+    the stream was tracked and the odd pair flagged; returns what the watcher saw."""
     from live_harness import LiveRun, bag_stamps
     env = {**ros_env, "ROS_DOMAIN_ID": os.environ.get("ROS_DOMAIN_ID", ros_env["ROS_DOMAIN_ID"])}
-    with LiveRun(live_free_running, tmp_path / "live.log", env, rate=0.5,
-                 play_args=WAIT_FOR_THE_GRAPH) as run:
+    with LiveRun(bag, tmp_path / "live.log", env, rate=0.5, play_args=WAIT_FOR_THE_GRAPH,
+                 graph_first=False) as run:
+        run.run_cmd += list(run_args)
+        run.start_graph()
         run.play()
         run.wait_played(LIVE_PAIRS / 5 + 90, settle_s=6.0)
         got, log = run.watcher.got, run.log()
     assert got.reference_ns is not None, log[-3000:]
-    after = [s for s in bag_stamps(LIVE_PAIRS, 10.0) if s >= got.reference_ns]
+    stamps = bag_stamps(LIVE_PAIRS, 10.0)
+    after = [s for s in stamps if s >= got.reference_ns]
     assert len([s for s in after if s in got.points]) >= 0.8 * len(after), log[-3000:]
-    odd = bag_stamps(LIVE_PAIRS, 10.0)[LIVE_ODD]
     flagged = sorted(s for s, w in got.pair_warnings.items() if "timing_offset" in w)
-    assert odd in got.points and flagged == [odd], got.pair_warnings
+    assert stamps[LIVE_ODD] in got.points and flagged == [stamps[LIVE_ODD]], got.pair_warnings
+    return got
+
+
+@pytest.mark.slow
+def test_live_free_running_cameras_pair_with_default_parameters(live_free_running, tmp_path,
+                                                                ros_env):
+    got = _live_run(live_free_running, tmp_path, ros_env)
     sync = next(v for k, v in got.diagnostics.items() if k.endswith("stereo_node/sync"))
     assert float(sync["sync_window_ms"]) == 50.0 and float(sync["frame_period_ms"]) == 100.0
     # every image that reached the node was paired (pairs lost later are the pacing's)
@@ -239,18 +248,7 @@ def test_live_driver_layout_compressed_free_running_cameras(live_free_running, t
                                                            ros_env):
     """Cameras under their own namespaces, PNG-compressed, free-running: `run` remapped onto
     the drivers' topics tracks the stream with default parameters."""
-    from live_harness import LiveRun, bag_stamps
     bag = driver_layout(re_record(live_free_running, tmp_path / "png", compression="png"),
                         tmp_path / "driver")
-    env = {**ros_env, "ROS_DOMAIN_ID": os.environ.get("ROS_DOMAIN_ID", ros_env["ROS_DOMAIN_ID"])}
-    with LiveRun(bag, tmp_path / "live.log", env, rate=0.5, play_args=WAIT_FOR_THE_GRAPH,
-                 graph_first=False) as run:
-        run.run_cmd += ["--left-topic", "/cam0/image_raw", "--right-topic", "/cam1/image_raw"]
-        run.start_graph()
-        run.play()
-        run.wait_played(LIVE_PAIRS / 5 + 90, settle_s=6.0)
-        got, log = run.watcher.got, run.log()
-    assert got.reference_ns is not None, log[-3000:]
-    after = [s for s in bag_stamps(LIVE_PAIRS, 10.0) if s >= got.reference_ns]
-    assert len([s for s in after if s in got.points]) >= 0.9 * len(after), log[-3000:]
-    assert "timing_offset" in got.pair_warnings.get(bag_stamps(LIVE_PAIRS, 10.0)[LIVE_ODD], "")
+    _live_run(bag, tmp_path, ros_env, "--left-topic", "/cam0/image_raw", "--right-topic",
+              "/cam1/image_raw")

@@ -157,7 +157,8 @@ class PairSynchronizer:
 
     @property
     def period_ns(self) -> int | None:
-        return self.timing.period_ns
+        with self._lock:  # the stereo node's worker thread asks while images arrive
+            return self.timing.period_ns
 
     def window_ns(self, *, final: bool = False) -> int | None:
         """The largest stamp difference of a pair now (auto: None while the period is
@@ -201,6 +202,10 @@ class PairSynchronizer:
 
     def values(self) -> dict[str, Any]:
         """The pairing window and the stamp offsets, for /diagnostics."""
+        with self._lock:
+            return self._values()
+
+    def _values(self) -> dict[str, Any]:
         window = self.window_ns()
         return {"sync_window_ms": window / 1e6 if window is not None else float("nan"),
                 "sync_window_from": self._window_source(), **self.timing.values(),
@@ -213,6 +218,10 @@ class PairSynchronizer:
 
     def no_pair_reason(self) -> str | None:
         """Why images arrive on both cameras but no pair forms (None while pairs form)."""
+        with self._lock:
+            return self._no_pair_reason()
+
+    def _no_pair_reason(self) -> str | None:
         if min(self.timing.since_pair) < STALL_ITEMS:
             return None
         offsets = self.timing.nearest_offsets_ns()
