@@ -38,7 +38,8 @@ def test_bad_messages_are_rejected_and_processing_goes_on(bag):
         points = []
         g.bus.listeners.append(lambda t, m: points.append(m) if t == "/stereo/dic/points"
                                else None)
-        bad_info = CameraInfo(height=10, width=10, k=[0.0] * 9)
+        # zero focal lengths (K all zero would be an uncalibrated driver: no calibration yet)
+        bad_info = CameraInfo(height=10, width=10, k=[0.0, 0.0, 5.0, 0.0, 0.0, 5.0, 0.0, 0.0, 1.0])
         g.deliver("/stereo/left/camera_info", bad_info)
         g.deliver("/stereo/right/camera_info", bad_info)
         stereo = g.node("stereo_node")
