@@ -18,23 +18,47 @@ from stereo_dic.synthetic.recordings import re_record
 pytestmark = pytest.mark.ros
 
 PAIRS = 8
-MOTIONS = [PlateMotion((k * 5e-5, 0.0, k * 1e-4), 0.0002 * k) for k in range(PAIRS)]
 #: right camera offsets (ms): free-running 0.5-4 ms, the 6th pair 30 ms
 OFFSETS_MS = (0.6, 3.9, 1.2, 0.5, 2.8, 30.0, 1.7, 3.1)
 ODD = OFFSETS_MS.index(30.0)
 
 
+def motion(frames: float) -> PlateMotion:
+    """The plate after ``frames`` frame periods: 1.3 px per frame across, towards the cameras
+    and stretching."""
+    return PlateMotion((frames * 2.5e-4, 0.0, frames * 5e-4), 0.0002 * frames)
+
+
 @pytest.fixture(scope="module")
 def raw_bag(tmp_path_factory):
     path = tmp_path_factory.mktemp("bags") / "plate"
-    make_stereo_bag(path, MOTIONS)
+    make_stereo_bag(path, [motion(k) for k in range(PAIRS)])
     return path
 
 
 @pytest.fixture(scope="module")
-def free_running(raw_bag, tmp_path_factory):
-    bag = re_record(raw_bag, tmp_path_factory.mktemp("bags") / "free", right_offsets_ms=OFFSETS_MS)
-    out = process_bag(bag, tmp_path_factory.mktemp("out") / "run")
+def free_running_bag(raw_bag, tmp_path_factory):
+    """``raw_bag`` from free-running cameras: the right stamps ``OFFSETS_MS`` late, and the odd
+    pair's right image shows the plate 30 ms (0.3 frames) later, as such a camera sees it."""
+    from bad_input_helpers import rewrite
+
+    from stereo_dic.ros.bag import read_messages
+    folder = tmp_path_factory.mktemp("bags")
+    make_stereo_bag(folder / "late", [motion(k + 0.3 * (k == ODD)) for k in range(PAIRS)])
+    late = [m for t, _, m in read_messages(folder / "late", ["/stereo/right/image_raw"])][ODD]
+
+    def late_right(topic, k, msg):
+        if topic == "/stereo/right/image_raw" and k == ODD:
+            late.header = msg.header
+            return topic, late
+        return topic, msg
+    mixed = rewrite(raw_bag, folder / "mixed", late_right)
+    return re_record(mixed, folder / "free", right_offsets_ms=OFFSETS_MS)
+
+
+@pytest.fixture(scope="module")
+def free_running(free_running_bag, tmp_path_factory):
+    out = process_bag(free_running_bag, tmp_path_factory.mktemp("out") / "run")
     return json.loads((out / "summary.json").read_text())
 
 
@@ -49,7 +73,19 @@ def test_the_pair_with_a_large_stamp_offset_is_flagged_as_timing(free_running):
                if any(w.startswith("timing_offset") for w in f["warnings"])]
     assert flagged == [ODD]
     odd = free_running["frames"][ODD]["warnings"]
-    assert "+30.0 ms" in odd[0] and not any(w.startswith("camera_moved") for w in odd)
+    assert len(odd) == 1 and "+30.0 ms" in odd[0]
+    assert not any(f["warnings"] for k, f in enumerate(free_running["frames"]) if k != ODD)
+
+
+def test_without_its_timing_the_late_pair_looks_like_a_moved_camera(free_running_bag,
+                                                                   tmp_path, monkeypatch):
+    """What the rig-health checks make of the same pair when the offset is not known: the
+    timing flag is what keeps a late image from passing for a bumped camera."""
+    from stereo_dic.ros.sync import PairSynchronizer
+    monkeypatch.setattr(PairSynchronizer, "timing_warning", lambda self, left, right: None)
+    out = process_bag(free_running_bag, tmp_path / "o")
+    frames = json.loads((out / "summary.json").read_text())["frames"]
+    assert "camera_moved" in frames[ODD]["warnings"]
 
 
 def test_exact_pairing_of_free_running_cameras_says_why_nothing_pairs(raw_bag, tmp_path, capfd):

@@ -243,7 +243,7 @@ class CalibrationNode(DicNode):
             self.get_logger().info(f"{name}: calibration stored by the {side} camera driver")
             return
         why = error or (response.status_message if response is not None else "no answer")
-        self.notice(f"{name} refused the calibration ({why}); the driver keeps its old "
+        self.notice(f"{name} refused the calibration ({why}), so the driver keeps its old "
                     "camera_info: check the driver's calibration URL, or set "
                     "store_calibration: publish")
 

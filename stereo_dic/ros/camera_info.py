@@ -130,11 +130,11 @@ def calibration_sources(node, info_topics: Sequence[str]) -> tuple[str, str | No
         name = node.resolve_topic_name(topic)
         found[name] = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}"
                               for i in node.get_publishers_info_by_topic(name)})
-    text = "; ".join(f"{t} from {', '.join(p) or 'no publisher yet'}" for t, p in found.items())
+    text = ", ".join(f"{t} from {', '.join(p) or 'no publisher yet'}" for t, p in found.items())
     doubled = {t: p for t, p in found.items() if len(p) > 1}
     if not doubled:
         return text, None
-    return text, ("calibration_sources: " + "; ".join(
+    return text, ("calibration_sources: " + ", ".join(
         f"{t} has {len(p)} publishers ({', '.join(p)})" for t, p in doubled.items()) +
         ": use one calibration source (the calibration node stores its result in drivers "
-        "that offer <camera>/set_camera_info; stop the other publisher otherwise)")
+        "that offer <camera>/set_camera_info, else stop the other publisher)")

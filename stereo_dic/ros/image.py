@@ -280,8 +280,8 @@ COMPRESSED_SUFFIX = "/compressed"
 #: what the JPEG warning says it costs (docs/ros-plumbing.md, benchmarks/bench_compressed.py)
 JPEG_WARNING = ("{topic}: JPEG (lossy) images: compression artefacts bias DIC (synthetic "
                 "bench, quality 95: image displacements 0.002 px RMS / 0.009 px max, 3D "
-                "displacements 0.6 um RMS / 7 um max off the lossless results; "
-                "docs/ros-plumbing.md); record PNG or TIFF (lossless)")
+                "displacements 0.6 um RMS / 7 um max off the lossless results, "
+                "docs/ros-plumbing.md): record PNG or TIFF (lossless)")
 
 
 class ImageTransports:

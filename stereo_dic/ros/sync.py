@@ -74,8 +74,8 @@ def timing_offset_warning(offset_ns: int, period_ns: int | None) -> str | None:
         return None
     return (f"timing_offset: right image {offset_ns / 1e6:+.1f} ms from the left "
             f"({100 * abs(offset_ns) / period_ns:.0f} % of the {period_ns / 1e6:.1f} ms frame "
-            "period): the cameras saw the specimen at different times (free-running cameras; "
-            "a hardware trigger avoids it)")
+            "period): the cameras saw the specimen at different times (free-running cameras, "
+            "which a hardware trigger avoids)")
 
 
 class StreamTiming:
@@ -233,7 +233,7 @@ class PairSynchronizer:
         window = self.window_ns(final=True)
         text = (f"no_pair: left and right images arrive but no pair forms: the nearest stamps "
                 f"of the two cameras are {seen} apart, the pairing window is "
-                f"{window / 1e6:g} ms ({self._window_source()}); ")
+                f"{window / 1e6:g} ms ({self._window_source()}): ")
         if not self.auto:
             need = 1.5 * near[-1] / 1e9
             return text + (f"set sync_slop to {AUTO_SLOP:g} (auto) or to at least "
