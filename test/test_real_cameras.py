@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 
 import numpy as np
 import pytest
@@ -288,3 +289,26 @@ def test_live_driver_layout_compressed_free_running_cameras(live_free_running, t
                         tmp_path / "driver")
     _live_run(bag, tmp_path, ros_env, "--left-topic", "/cam0/image_raw", "--right-topic",
               "/cam1/image_raw")
+
+
+@pytest.mark.slow
+def test_live_exact_pairing_of_free_running_cameras_says_why(live_free_running, tmp_path,
+                                                            ros_env):
+    """sync_slop 0 (equal stamps only) on free-running cameras: nothing pairs, and the log
+    and /diagnostics say why and what to set."""
+    from live_harness import LiveRun
+    params = tmp_path / "exact.yaml"
+    params.write_text("/**:\n  ros__parameters:\n    sync_slop: 0.0\n")
+    env = {**ros_env, "ROS_DOMAIN_ID": os.environ.get("ROS_DOMAIN_ID", ros_env["ROS_DOMAIN_ID"])}
+    with LiveRun(live_free_running, tmp_path / "live.log", env, rate=1.0, params=params,
+                 play_args=WAIT_FOR_THE_GRAPH) as run:
+        run.play()
+        warnings = set()  # the stereo node's warnings while the cameras stream
+        deadline = time.monotonic() + 60
+        while run.player.poll() is None and time.monotonic() < deadline:
+            run.watcher.spin(0.2)
+            warnings |= {v["warnings"] for k, v in run.watcher.got.diagnostics.items()
+                         if k.endswith("/stereo_node")}
+        got, log = run.watcher.got, run.log()
+    assert not got.points and "no_pair: left and right images arrive" in log, log[-3000:]
+    assert any("no_pair" in w and "sync_slop to -1" in w for w in warnings), warnings
