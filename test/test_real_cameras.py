@@ -222,22 +222,24 @@ def test_live_free_running_cameras_pair_with_default_parameters(live_free_runnin
     assert 0.5 <= abs(float(sync["stamp_offset_ms_median"])) <= 4.0
 
 
-def test_calibrate_reads_a_png_compressed_bag_as_the_raw_one(tmp_path):
+def test_calibrate_reads_png_compressed_and_free_running_bags_as_the_raw_one(tmp_path):
     from stereo_dic.cli.main import main as cli
     from stereo_dic.synthetic.scenarios import settings_with, write_scenario
     raw = tmp_path / "raw"
     write_scenario("calibration", raw, settings_with(frames=10, width=320, height=256, seed=3,
                                                      distance=0.35))
-    png = re_record(raw, tmp_path / "png", compression="png")
+    variants = {"png": re_record(raw, tmp_path / "png", compression="png"),
+                "free": re_record(raw, tmp_path / "free", right_offsets_ms=OFFSETS_MS)}
     argv = ["--target", "chessboard", "--rows", "8", "--cols", "11", "--quiet"]
     from stereo_dic.synthetic.truth import load_truth
     square = load_truth(raw).extra["target"]["square"]
-    for bag, out in ((raw, tmp_path / "cal_raw"), (png, tmp_path / "cal_png")):
+    for name, bag in {"raw": raw, **variants}.items():
         assert cli(["calibrate", str(bag), *argv, "--square", repr(square), "--out",
-                    str(out)]) == 0
-    for name in ("left.yaml", "right.yaml"):
-        assert (tmp_path / "cal_png" / name).read_text() == (tmp_path / "cal_raw" /
-                                                              name).read_text()
+                    str(tmp_path / f"cal_{name}")]) == 0
+    for name in variants:
+        for camera in ("left.yaml", "right.yaml"):
+            assert (tmp_path / f"cal_{name}" / camera).read_text() == \
+                (tmp_path / "cal_raw" / camera).read_text(), name
 
 
 # ------------------------------------------------------------------ driver topic layouts
