@@ -8,6 +8,8 @@ import zlib
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from sensor_msgs.msg import CompressedImage, Image
 
 from stereo_dic.errors import MessageConversionError
@@ -84,3 +86,21 @@ def test_one_transport_per_camera_and_a_warning_for_jpeg():
     for _ in range(3):
         jpeg_camera(compress_image(raw, "jpeg"))
     assert len(warned) == 1 and "right/image_raw/compressed: JPEG" in warned[0]
+
+
+@pytest.mark.parametrize("fmt", ["png", "tiff", "jpeg"])
+def test_a_truncated_file_is_refused(fmt):
+    packed = compress_image(array_to_image(speckle(np.uint8)), fmt)
+    packed.data = packed.data[: len(packed.data) // 2]
+    with pytest.raises(MessageConversionError):
+        decompress_image(packed)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.binary(max_size=300), st.sampled_from([b"", b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff",
+                                                 b"II*\x00", b"MM\x00*"]))
+def test_fuzzed_payloads_raise_only_conversion_errors(data, magic):
+    try:
+        decompress_image(CompressedImage(format="png", data=magic + data))
+    except MessageConversionError:
+        pass

@@ -233,8 +233,8 @@ def compressed_size(data: bytes) -> tuple[int, int]:
     from PIL import Image as PilImage
     from PIL import UnidentifiedImageError
     try:
-        with warnings.catch_warnings():  # Pillow warns above 89 Mpx; our limit is checked next
-            warnings.simplefilter("ignore", PilImage.DecompressionBombWarning)
+        with warnings.catch_warnings():  # above 89 Mpx, on corrupt tags: our checks follow
+            warnings.simplefilter("ignore")
             with PilImage.open(io.BytesIO(data)) as header:
                 return int(header.width), int(header.height)
     except PilImage.DecompressionBombError as exc:
