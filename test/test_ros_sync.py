@@ -254,3 +254,38 @@ def test_timing_offset_threshold_is_a_tenth_of_the_period():
     assert timing_offset_warning(10 * MS, PERIOD) is None
     assert timing_offset_warning(-11 * MS, PERIOD).startswith("timing_offset: right image -11.0")
     assert timing_offset_warning(30 * MS, None) is None  # period unknown: no claim
+
+
+def test_auto_never_pairs_a_repeated_stamp_waiting_in_the_queue():
+    sync, pairs = collector(slop_s=AUTO_SLOP)
+    feed(sync, [("L", 0), ("R", MS), ("L", PERIOD), ("L", PERIOD), ("R", PERIOD + MS),
+                ("R", 2 * PERIOD + MS), ("L", 2 * PERIOD)])
+    sync.flush()
+    assert pairs == [(0, MS), (PERIOD, PERIOD + MS), (2 * PERIOD, 2 * PERIOD + MS)]
+    assert (sync.dropped_left, sync.dropped_right) == (1, 0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(left=st.lists(st.integers(0, 2000), max_size=30),
+       right=st.lists(st.integers(0, 2000), max_size=30), interleave=st.randoms())
+def test_fuzz_invariants_of_the_automatic_window(left, right, interleave):
+    """Auto: every item is paired at most once or dropped, pairs come in order, and no pair
+    is farther apart than the window when it was formed."""
+    left, right = sorted(set(left)), sorted(set(right))
+    events = [("L", t) for t in left] + [("R", t) for t in right]
+    order = sorted(range(len(events)), key=lambda i: (interleave.random(), i))
+    streams = {"L": iter(left), "R": iter(right)}
+    got, windows = [], []
+
+    def paired(a, b):
+        got.append((a.stamp_ns, b.stamp_ns))
+        windows.append(sync.window_ns(final=True))
+    sync = PairSynchronizer(paired, slop_s=AUTO_SLOP, queue_size=50)
+    feed(sync, [(events[i][0], next(streams[events[i][0]])) for i in order])
+    sync.flush()
+    assert sync.pairs + sync.dropped_left == len(left)
+    assert sync.pairs + sync.dropped_right == len(right)
+    assert [p[0] for p in got] == sorted(p[0] for p in got)
+    assert len({p[0] for p in got}) == len(got) == len({p[1] for p in got})
+    for (lt, rt), window in zip(got, windows, strict=True):
+        assert abs(lt - rt) <= window

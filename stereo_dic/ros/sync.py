@@ -316,6 +316,10 @@ class PairSynchronizer:
             self._queues[1 - older].pop(0)
             pair = (a, b) if older == 0 else (b, a)
             self._emit(*pair)
+            for side, queue in enumerate(self._queues):  # e.g. a repeated stamp still queued
+                while queue and queue[0].stamp_ns <= self._last_pair_ns:
+                    queue.pop(0)
+                    self._drop(side)
 
     def _closer_than_any_later(self, gap: int) -> bool:
         """Auto: the next frame of a camera comes at least half a period later, so a pair
