@@ -67,6 +67,8 @@ def test_free_running_cameras_pair_every_frame_with_default_parameters(free_runn
     assert free_running["status"] == "complete", free_running["dropped_pairs"]
     assert free_running["frames_processed"] == PAIRS
     assert free_running["dropped_pairs"] == {}
+    offsets = [f["stamp_offset_ms"] for f in free_running["frames"]]
+    assert offsets == pytest.approx(OFFSETS_MS, abs=1e-6)
 
 
 def test_the_pair_with_a_large_stamp_offset_is_flagged_as_timing(free_running):

@@ -213,6 +213,7 @@ class FrameRecord:
     warnings: list[str] = field(default_factory=list)
     max_abs_dz: float = math.nan
     max_e1: float = math.nan
+    stamp_offset_ms: float = math.nan  # right stamp - left stamp of the pair (stereo)
 
     def to_dict(self) -> dict:
         return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
@@ -309,6 +310,7 @@ class _Recorder:
             rec.valid_fraction = _float(values.get("valid_fraction"))
             rec.epipolar_rms_px = _float(values.get("epipolar_rms_px"))
             rec.mean_zncc = _float(values.get("mean_zncc"))
+            rec.stamp_offset_ms = _float(values.get("stamp_offset_ms"))
             text = values.get("warnings", "")
             rec.warnings = [w for w in text.split("; ") if w]
 
