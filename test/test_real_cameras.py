@@ -142,6 +142,36 @@ def test_lossless_compressed_bags_give_the_raw_bags_results_exactly(fmt, raw_bag
                 np.testing.assert_array_equal(a[name], b[name], err_msg=f"{topic} {name}")
 
 
+def _recompressed(src, dst, mode: str, storage: str):
+    """``src`` rewritten as ros2 bag record writes it with zstd compression ``mode``."""
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+
+    from stereo_dic.ros.bag import read_raw, typestore
+    writer = Writer(dst, version=Writer.VERSION_LATEST, storage_plugin=StoragePlugin[storage])
+    writer.set_compression(CompressionMode[mode], CompressionFormat.ZSTD)
+    with writer:
+        connections = {}
+        for topic, msgtype, stamp, raw in read_raw(src):
+            if topic not in connections:
+                connections[topic] = writer.add_connection(topic, msgtype, typestore=typestore())
+            writer.write(connections[topic], stamp, raw)
+    return dst
+
+
+@pytest.mark.parametrize("mode, storage", [("MESSAGE", "SQLITE3"), ("FILE", "SQLITE3"),
+                                           ("STORAGE", "MCAP")])
+def test_zstd_compressed_recordings_give_the_raw_bags_results(mode, storage, raw_bag,
+                                                             raw_results, tmp_path):
+    """Compression of the recording itself (ros2 bag record --compression-mode): the same."""
+    from nodes_helpers import outputs_by_stamp
+    bag = _recompressed(raw_bag, tmp_path / "zstd", mode, storage)
+    got = outputs_by_stamp(process_bag(bag, tmp_path / "o") / "results")
+    want = outputs_by_stamp(raw_results)
+    for topic, frames in want.items():
+        assert len(frames) == PAIRS and all(
+            bytes(got[topic][stamp].data) == bytes(msg.data) for stamp, msg in frames.items())
+
+
 def test_a_jpeg_bag_is_processed_with_a_warning(raw_bag, tmp_path, capfd):
     bag = re_record(raw_bag, tmp_path / "jpeg", compression="jpeg")
     out = process_bag(bag, tmp_path / "o")
