@@ -58,7 +58,8 @@ class StandInDriver:
         return response
 
 
-def _live(tmp_path, namespace: str, *, accept: bool = True, drivers: bool = True):
+def _live(tmp_path, namespace: str, *, accept: bool = True, drivers: bool = True,
+          saved: str = ""):
     """A calibration node holding a finished calibration beside stand-in drivers, spinning."""
     import rclpy
     from rclpy.context import Context
@@ -69,7 +70,8 @@ def _live(tmp_path, namespace: str, *, accept: bool = True, drivers: bool = True
     ctx = Context()
     rclpy.init(context=ctx)
     node = CalibrationNode(context=ctx, namespace=namespace, parameter_overrides=[
-        Parameter("output_dir", value=str(tmp_path / "cal"))])
+        Parameter("output_dir", value=str(tmp_path / "cal")),
+        Parameter("calibration_dir", value=saved)])
     node.calibration = StereoCalibration(RIG, {"rms_px": {"stereo": 0.02}})
     driver_node = rclpy.create_node("camera_driver", namespace=namespace, context=ctx)
     found = {side: StandInDriver(driver_node, side, accept=accept) for side in ("left", "right")
@@ -160,3 +162,22 @@ def test_two_publishers_of_a_camera_info_are_a_warning():
     assert "/stereo/calibration_node" in warning and "right" not in warning.split(":")[1]
     Graph.publishers["/stereo/left/camera_info"].pop()
     assert calibration_sources(Graph(), ["left/camera_info", "right/camera_info"])[1] is None
+
+
+@pytest.mark.parametrize("drivers", [True, False])
+def test_a_saved_calibration_is_published_at_start_unless_the_drivers_keep_one(tmp_path,
+                                                                               drivers):
+    from stereo_dic.nodes.calibration_node import DRIVER_DISCOVERY_S
+    from stereo_dic.ros.camera_info import save_calibration_dir
+    save_calibration_dir(tmp_path / "saved", RIG)
+    node, _, close = _live(tmp_path, f"/cal_{time.monotonic_ns() % 10**8}", drivers=drivers,
+                           saved=str(tmp_path / "saved"))
+    try:
+        assert node.infos is not None
+        published = _wait(lambda: "left/camera_info" in node.outputs,
+                          DRIVER_DISCOVERY_S + 1.5)
+        assert published != drivers
+        if drivers:
+            assert "not published" in node.health.state
+    finally:
+        close()

@@ -13,8 +13,9 @@ when both camera drivers offer ``<camera>/set_camera_info`` (sensor_msgs/srv/Set
 they keep it and publish it on their camera_info, the graph's one calibration source. Without
 such drivers (or with ``store_calibration: publish``) the node publishes ``left/camera_info``
 and ``right/camera_info`` itself (transient local) after each calibrate; its publishers exist
-only then, so a driver's camera_info is never doubled by an idle one. At start a saved
-calibration in ``calibration_dir`` is published that way. The node's status on
+only then, so a driver's camera_info is never doubled by an idle one. A saved calibration in
+``calibration_dir`` is published at start (after ``DRIVER_DISCOVERY_S``), unless the drivers
+offer set_camera_info: then theirs is the calibration source. The node's status on
 ``/diagnostics`` says where the calibration went.
 
 Target detection and the bundle adjustment run on the node's worker thread: images keep being
@@ -49,6 +50,7 @@ from stereo_dic.ros.sync import AUTO_SLOP, SYNC_SLOP_TEXT, StereoSynchronizer
 TARGET_KINDS = ("chessboard", "charuco", "circles", "acircles")
 K3_CHOICES = {"auto": None, "free": False, "held": True}  # -> CalibrationSettings.fix_k3
 STORE_CHOICES = ("auto", "publish")
+DRIVER_DISCOVERY_S = 2.0  # how long a starting node gives DDS to find the drivers' services
 SIDES = ("left", "right")
 
 
@@ -118,8 +120,14 @@ class CalibrationNode(DicNode):
         self.create_service(Trigger, "~/save", self._service(self.save))
         self.create_service(Trigger, "~/reset", self._service(self.reset))
         if p["calibration_dir"] and Path(p["calibration_dir"], "left.yaml").exists():
-            from stereo_dic.ros.camera_info import load_calibration_dir
-            self._publish_rig(load_calibration_dir(p["calibration_dir"]))
+            from stereo_dic.ros.camera_info import load_calibration_dir, stereo_camera_infos
+            saved = load_calibration_dir(p["calibration_dir"])
+            self.infos = stereo_camera_infos(saved)
+            if p["store_calibration"] == "publish":
+                self._publish_rig(saved)
+            else:  # once the drivers could be discovered: theirs, if they keep one
+                self._start_timer = self.create_timer(
+                    DRIVER_DISCOVERY_S, self.guard(lambda: self._publish_saved(saved), "timer"))
 
     # ------------------------------------------------------------------ views
     def on_pair(self, left: Image, right: Image) -> None:
@@ -230,6 +238,18 @@ class CalibrationNode(DicNode):
         names = " and ".join(self._service_name(side) for side in SIDES)
         self.stored_in = f"sent to the camera drivers' {names}"
         return self.stored_in
+
+    def _publish_saved(self, rig) -> None:
+        """At start: the saved calibration is published unless the drivers keep their own
+        (they offer set_camera_info): one calibration source at a time."""
+        self.destroy_timer(self._start_timer)
+        if not self._drivers_offer_service():
+            self._publish_rig(rig)
+            return
+        self.health.state = (f"{self.params['calibration_dir']} not published: the camera "
+                             "drivers keep the calibration (they offer set_camera_info); "
+                             "~/save stores a new one in them")
+        self.get_logger().info(self.health.state)
 
     def _service_name(self, side: str) -> str:
         return self.resolve_service_name(self._info_clients[side].srv_name)
