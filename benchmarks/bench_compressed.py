@@ -5,7 +5,9 @@ re-records it as image_transport would (``synthetic.recordings.re_record``: PNG,
 several qualities), runs ``stereo-dic process`` on each and compares every result with the
 raw bag's: the tracked image displacements (u, v of both cameras, px) and the 3D
 displacements (dx, dy, dz, um), RMS and max over the points valid in both runs. PNG must
-come out identical. Prints a table and writes benchmarks/results/compressed.json.
+come out identical. Then times ``decompress_image`` (what every node subscribed to a
+compressed camera does per image) at two sensor sizes. Prints tables and writes
+benchmarks/results/compressed.json.
 
     .venv/bin/python benchmarks/bench_compressed.py [--frames 6] [--width 640 --height 512]
 """
@@ -14,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +24,7 @@ import numpy as np
 from stereo_dic.nodes import clouds
 from stereo_dic.nodes.offline import process_bag
 from stereo_dic.ros.bag import read_messages
+from stereo_dic.ros.image import array_to_image, compress_image, decompress_image
 from stereo_dic.synthetic.recordings import re_record
 from stereo_dic.synthetic.scenarios import settings_with, write_scenario
 
@@ -55,6 +59,27 @@ def differences(run: dict, raw: dict) -> dict[str, float]:
             "points_max_um": float(np.abs(um_all).max())}
 
 
+def decode_times(repeats: int = 5) -> dict[str, dict[str, float]]:
+    """Median ms of ``decompress_image`` per format on a speckle image of each size."""
+    import cv2
+    out: dict[str, dict[str, float]] = {}
+    rng = np.random.default_rng(0)
+    for w, h in ((1224, 1024), (2448, 2048)):
+        speckle = cv2.GaussianBlur(rng.integers(0, 256, (h, w)).astype(np.uint8), (0, 0), 1.5)
+        msg = array_to_image(speckle)
+        row = {}
+        for fmt in ("png", "tiff", "jpeg"):
+            packed = compress_image(msg, fmt)
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                decompress_image(packed)
+                times.append(1e3 * (time.perf_counter() - t0))
+            row[fmt] = float(np.median(times))
+        out[f"{w}x{h}"] = row
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=6)
@@ -86,8 +111,13 @@ def main() -> None:
     for name, r in rows.items():
         print(f"| {name} | {r['bag_mb']:.1f} | {r['track_rms_px']:.4f} | "
               f"{r['track_max_px']:.4f} | {r['points_rms_um']:.3f} | {r['points_max_um']:.3f} |")
+    decode = decode_times()
+    print("\n| decode ms (median, mono8 speckle) | PNG | TIFF | JPEG |\n|---|---|---|---|")
+    for size, row in decode.items():
+        print(f"| {size} | {row['png']:.1f} | {row['tiff']:.1f} | {row['jpeg']:.1f} |")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps({"settings": vars(args), "rows": rows}, indent=2) + "\n")
+    RESULTS.write_text(json.dumps({"settings": vars(args), "rows": rows, "decode_ms": decode},
+                                  indent=2) + "\n")
     print(f"wrote {RESULTS}")
 
 
