@@ -43,7 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bulge", type=float, default=0.002,
                         help="bulge: final out-of-plane amplitude, m (default 0.002)")
     parser.add_argument("--tension-strain", type=float, default=0.004,
-                        help="tension: final nominal axial strain (doubled at the neck)")
+                        help="tension, tensile: final nominal axial strain "
+                             "(tension: doubled at the neck)")
     parser.add_argument("--bump-deg", type=float, default=0.05,
                         help="camera-bump: rotation of the right camera, degrees")
     parser.add_argument("--bump-frame", type=int, default=None,

@@ -46,12 +46,18 @@ SCENARIOS: dict[str, str] = {
     "uniform-strain": "homogeneous in-plane strain (--exx, --eyy) of a flat plate",
     "bulge": "out-of-plane Gaussian bulge growing over the frames (a pressurised membrane)",
     "tension": "dogbone plate in tension: non-uniform axial strain with a neck at the centre",
+    "tensile": "dogbone tensile test: near-uniform axial strain over the gauge section (a mild "
+               "concentration at the centre), up to --tension-strain",
     "camera-bump": "static plate; the right camera rotates by --bump-deg after --bump-frame",
     "lighting": "static plate; illumination dims, ambient light rises, a bright spot crosses "
                 "the left view",
     "defocus": "static plate; the left camera loses focus (Gaussian PSF up to --max-blur px)",
 }
 START_NS = 1_700_000_000 * 10**9
+# the tensile test's gauge section before necking: strain within ~10 % of uniform, a gradient a
+# strain window resolves (the `tension` scenario's sharp neck is for the strain maps)
+TENSILE_CONCENTRATION = 0.1
+TENSILE_WIDTH = 0.3
 SPECKLE_RADIUS_PX = 2.2  # Gaussian radius a of the speckles, in pixels of the left camera
 
 # The calibration scenario is a set a careful lab records (see docs/calibration.md):
@@ -143,7 +149,7 @@ def plan_scenario(name: str, settings: ScenarioSettings = ScenarioSettings()) ->
         return _plan_calibration(s, rig)
     px_m = s.distance / rig.left.K[0, 0]
     view_w = s.width * px_m
-    if name == "tension":
+    if name in ("tension", "tensile"):
         surface = Plate(width=0.6 * view_w, height=2.0 * view_w, shape="dogbone",
                         gauge_width=0.32 * view_w, gauge_length=0.35 * view_w,
                         fillet=0.15 * view_w)
@@ -168,6 +174,10 @@ def plan_scenario(name: str, settings: ScenarioSettings = ScenarioSettings()) ->
         elif name == "tension":
             frame.deformation = TensionField(strain=s.tension_strain * p, concentration=1.0,
                                              width=0.1 * view_w)
+        elif name == "tensile":
+            frame.deformation = TensionField(strain=s.tension_strain * p,
+                                             concentration=TENSILE_CONCENTRATION,
+                                             width=TENSILE_WIDTH * view_w)
         elif name == "camera-bump" and k >= bump_at:
             frame.right = bumped
         elif name == "lighting":
