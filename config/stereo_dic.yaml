@@ -185,7 +185,7 @@
     resume: false
     # pairs whose rays miss by more than this (px) are invalid
     max_reprojection_px: 2.0
-    # compute image sharpness and brightness (for the defocus and lighting warnings) every n-th pair, reusing them in between (about 50 ms per 1 Mpx pair); 0 = never
+    # compute image sharpness and brightness (for the defocus and lighting warnings) every n-th pair, reusing them in between (about 20 ms per 1 Mpx pair); 0 = never
     image_statistics_every: 5
     # a requested track not received within this time gives its pair up (the cameras are asked for the next one)
     track_timeout_s: 2.0
@@ -250,6 +250,23 @@
     smoothing_sigma: 0.0
     # frames of the causal moving average of displacements (1 = off)
     temporal_frames: 1
+
+/stereo/gauges_node:
+  ros__parameters:
+    # force component of load/wrench and load/force taken as the load (norm: the magnitude) (one of: x, y, z, norm)
+    load.axis: z
+    # factor on the load (e.g. -1 when tension reads negative)
+    load.scale: 1.0
+    # the machine's clock minus the cameras' (s): a load sample stamped t belongs to the pair at t - offset
+    load.stamp_offset_s: 0.0
+    # specimen cross-section (m^2) for the engineering stress = load / cross-section (0 = no stress)
+    load.cross_section_m2: 0.0
+    # stream time a pair waits for a load sample after it before it goes out without load
+    load.wait_s: 1.0
+    # a longer gap between load samples gives no load
+    load.max_gap_s: 0.5
+    # rate of the load-strain curve image (0 = off; drawn only while subscribed)
+    curve.rate_hz: 2.0
 
 /stereo/calibration_node:
   ros__parameters:

@@ -35,6 +35,7 @@ def _nodes(context):
                                                        "tile_count": tiles}))
     actions.append(node("stereo_node", "stereo_node", {"tile_count": tiles}))
     actions.append(node("strain_node", "strain_node", {"mode": "3d"}))
+    actions.append(node("gauges_node", "gauges_node", {}))
     if with_calibration:
         actions.append(node("calibration_node", "calibration_node", {}))
     return actions

@@ -92,7 +92,7 @@ def test_run_composed_starts_every_node_and_stops_on_sigint(tmp_path, ros_env):
         ctx = Context()
         rclpy.init(context=ctx, domain_id=int(ros_env["ROS_DOMAIN_ID"]))
         probe = rclpy.create_node("probe", context=ctx)
-        want = {"left_tracker", "right_tracker", "stereo_node", "strain_node"}
+        want = {"left_tracker", "right_tracker", "stereo_node", "strain_node", "gauges_node"}
         deadline = time.monotonic() + 40
         names = set()
         while time.monotonic() < deadline and not want <= names:

@@ -16,7 +16,13 @@ from collections.abc import Iterable, Mapping, Sequence
 
 import yaml
 
-from stereo_dic.nodes import calibration_node, stereo_node, strain_node, tracker_node
+from stereo_dic.nodes import (
+    calibration_node,
+    gauges_node,
+    stereo_node,
+    strain_node,
+    tracker_node,
+)
 from stereo_dic.nodes.parameters import (
     ParamSpec,
     is_known_parameter,
@@ -28,8 +34,10 @@ from stereo_dic.nodes.parameters import (
 
 def graph_parameter_specs(node_names: Iterable[str] = ()) -> dict[str, list[ParamSpec]]:
     """Node name -> parameter specs: every node of ``all_node_specs`` plus ``node_names``
-    (tiled trackers ``left_tracker_0`` ... take the tracker's parameters)."""
+    (tiled trackers ``left_tracker_0`` ... take the tracker's parameters; the gauges node
+    takes any ``gauges.<name>``)."""
     out = all_node_specs()
+    out["gauges_node"] = gauges_node.catalog_specs()
     for name in node_names:
         base = re.sub(r"_\d+$", "", name)
         if name not in out and base in out:
@@ -100,6 +108,7 @@ def all_node_specs() -> dict[str, list[ParamSpec]]:
         "right_tracker": right,
         "stereo_node": stereo_node.parameter_specs(),
         "strain_node": strain_node.parameter_specs(),
+        "gauges_node": gauges_node.parameter_specs(),
         "calibration_node": calibration_node.parameter_specs(),
     }
 
@@ -110,6 +119,7 @@ def documented_nodes() -> dict[str, list[ParamSpec]]:
     tracker = [dataclasses.replace(s, default="left") if s.name == "camera" else s
                for s in nodes.pop("left_tracker")]
     nodes.pop("right_tracker")
+    nodes["gauges_node"] = gauges_node.catalog_specs()
     return {"tracker_node": tracker, **nodes}
 
 

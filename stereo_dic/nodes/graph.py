@@ -17,13 +17,14 @@ from typing import Any
 
 from stereo_dic.nodes.calibration_node import CalibrationNode
 from stereo_dic.nodes.common import NAMESPACE, ignore_interrupts
+from stereo_dic.nodes.gauges_node import GaugesNode
 from stereo_dic.nodes.parameters import load_params_file, overrides_for
 from stereo_dic.nodes.stereo_node import StereoNode
 from stereo_dic.nodes.strain_node import StrainNode
 from stereo_dic.nodes.tracker_node import TrackerNode
 
 NODE_CLASSES = {"tracker": TrackerNode, "stereo": StereoNode, "strain": StrainNode,
-                "calibration": CalibrationNode}
+                "calibration": CalibrationNode, "gauges": GaugesNode}
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,7 @@ def stereo_graph(*, tiles: int = 1, calibration_dir: str | None = None,
         stereo["calibration_dir"] = str(calibration_dir)
     specs.append(NodeSpec("stereo", "stereo_node", stereo))
     specs.append(NodeSpec("strain", "strain_node", {"mode": "3d"}))
+    specs.append(NodeSpec("gauges", "gauges_node", {}))
     if with_calibration_node:
         specs.append(NodeSpec("calibration", "calibration_node", {}))
     return specs

@@ -48,6 +48,7 @@ class BagInputs:
     right_info: str
     present: dict[str, tuple[str, int]]
     rename: dict[str, str] = field(default_factory=dict)
+    load_topics: tuple[str, ...] = ()  # the testing machine's load, when the bag has it
 
     def count(self, topic: str | None) -> int:
         return self.present.get(topic, ("", 0))[1] if topic else 0
@@ -144,7 +145,11 @@ def _inputs(present: dict, left: str, right: str | None, namespace: str) -> BagI
     rename = {left: ns_topic["left"], left_info: ns_topic["left_info"]}
     if right is not None:
         rename.update({right: ns_topic["right"], right_info: ns_topic["right_info"]})
-    return BagInputs(right is not None, left, right, left_info, right_info, present, rename)
+    load = tuple(t for t in (topics.absolute(r, namespace) for r in (topics.REL_LOAD_WRENCH,
+                                                                     topics.REL_LOAD_FORCE))
+                 if t in present)
+    return BagInputs(right is not None, left, right, left_info, right_info, present, rename,
+                     load)
 
 
 # ------------------------------------------------------------------------ camera_info

@@ -52,5 +52,9 @@ def calibration_node() -> None:
     spin("calibration")
 
 
+def gauges_node() -> None:
+    spin("gauges")
+
+
 if __name__ == "__main__":
     spin(sys.argv[1], sys.argv)

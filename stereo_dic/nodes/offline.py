@@ -540,7 +540,7 @@ def _deliver_bag(g: OfflineGraph, bag, inputs: BagInputs, recorder: _Recorder,
     returns (seconds, left images delivered). Closes the results writer."""
     from stereo_dic.ros.bag import read_messages
     writer = recorder.writer
-    wanted = inputs.image_topics + (inputs.info_topics if infos else [])
+    wanted = inputs.image_topics + (inputs.info_topics if infos else []) + [*inputs.load_topics]
     total = inputs.count(inputs.left) if max_pairs is None else min(max_pairs,
                                                                      inputs.count(inputs.left))
     t0 = time.perf_counter()

@@ -197,6 +197,7 @@ def overrides_for(params_file: Mapping[str, Mapping], node_name: str, namespace:
 #: parameters every rclpy node has besides its own (``qos_overrides.*`` come with its topics)
 RCLPY_PARAMETERS = ("use_sim_time", "start_type_description_service")
 RCLPY_PREFIXES = ("qos_overrides.",)
+FAMILY_SUFFIX = ".<name>"  # a spec named ``gauges.<name>``: one parameter per user-given name
 
 
 def nearest_name(name: str, known: Iterable[str]) -> str:
@@ -206,8 +207,11 @@ def nearest_name(name: str, known: Iterable[str]) -> str:
 
 
 def is_known_parameter(param: str, names: set[str]) -> bool:
-    """``param`` is one of ``names`` or a parameter every rclpy node has."""
-    return param in names or param in RCLPY_PARAMETERS or param.startswith(RCLPY_PREFIXES)
+    """``param`` is one of ``names`` (a ``family.<name>`` entry stands for every
+    ``family.x``) or a parameter every rclpy node has."""
+    families = tuple(n[:-len(FAMILY_SUFFIX)] + "." for n in names if n.endswith(FAMILY_SUFFIX))
+    return (param in names or param in RCLPY_PARAMETERS or param.startswith(RCLPY_PREFIXES)
+            or (bool(families) and param.startswith(families)))
 
 
 def params_file_problems(params_file: Mapping[str, Mapping[str, Any]],
@@ -229,7 +233,7 @@ def params_file_problems(params_file: Mapping[str, Mapping[str, Any]],
         specs = {s.name: s for n in matched for s in nodes[n]}
         for param, value in params.items():
             spec = specs.get(param)
-            if spec is None and not is_known_parameter(param, set()):
+            if spec is None and not is_known_parameter(param, set(specs)):
                 where = matched[0] if len(matched) == 1 else f"any of {', '.join(matched)}"
                 problems.append(f"{param!r} under {key!r} is not a parameter of {where}"
                                 + nearest_name(param, specs))

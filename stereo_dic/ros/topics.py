@@ -18,6 +18,8 @@ REL_STRAIN2D = "left/dic/strain2d"
 REL_SPECIMEN_TRANSFORM = "dic/specimen_transform"
 # Between the nodes of the graph (docs/live.md): the reference pair and who tracks what.
 REL_LEFT_REFERENCE = "left/dic/reference"
+REL_LOAD_WRENCH = "load/wrench"  # the testing machine's load (docs/gauges.md)
+REL_LOAD_FORCE = "load/force"
 REL_SEEDS = "right/dic/seeds"
 
 

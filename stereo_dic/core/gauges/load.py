@@ -35,15 +35,20 @@ class LoadPairer:
 
     def __init__(self, *, offset_s: float = 0.0, area_m2: float = 0.0, wait_s: float = 1.0,
                  max_gap_s: float = 0.5) -> None:
-        self.offset_ns = int(round(offset_s * 1e9))
-        self.area_m2 = area_m2
-        self.wait_ns = int(wait_s * 1e9)
-        self.max_gap_ns = int(max_gap_s * 1e9)
+        self.configure(offset_s=offset_s, area_m2=area_m2, wait_s=wait_s, max_gap_s=max_gap_s)
         self._t: list[int] = []  # sorted machine stamps (lists: bisect needs O(1) indexing)
         self._f: list[float] = []
         self._pending: list[tuple[int, Any]] = []
         self.samples = 0
         self.refused = 0
+
+    def configure(self, *, offset_s: float, area_m2: float, wait_s: float,
+                  max_gap_s: float) -> None:
+        """New settings from the next pair on; the samples received are kept."""
+        self.offset_ns = int(round(offset_s * 1e9))
+        self.area_m2 = area_m2
+        self.wait_ns = int(wait_s * 1e9)
+        self.max_gap_ns = int(max_gap_s * 1e9)
 
     @property
     def active(self) -> bool:
