@@ -6,6 +6,7 @@ next pair while a refused one says why."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -196,3 +197,21 @@ def test_gauges_added_and_moved_at_run_time_apply_from_the_next_pair(tensile):
     assert lengths[3] == pytest.approx(lengths[0] * 100 / 250, rel=0.02)
     assert ["pr/dx" in m.name for m in gauges] == [False] * 3 + [True] * 3
     assert all("far/valid" not in m.name for m in gauges)
+
+
+def test_export_and_report_carry_the_gauges(processed, tmp_path):
+    from stereo_dic.report.export import export_run
+    from stereo_dic.report.html import build_report
+    export_run(processed, tmp_path / "export")
+    lines = (tmp_path / "export" / "csv" / "gauges.csv").read_text().splitlines()
+    head = lines[0].split(",")
+    assert head[0] == "stamp_ns" and "ext/strain [1]" in head and "load/stress [Pa]" in head
+    assert "pr/dx [m]" in head and len(lines) == 1 + FRAMES
+    loads = _by_topic(processed / "results", "/stereo/dic/gauges/load")
+    last = dict(zip(head, lines[-1].split(","), strict=True))
+    assert float(last["ext/strain [1]"]) == pytest.approx(_channels(loads[-1][1])["ext/strain"],
+                                                          rel=1e-8)
+    assert last["corner/exx [1]"] == ""  # invalid: an empty cell
+    page = build_report(processed, out_dir=tmp_path / "report")
+    assert (tmp_path / "report" / "gauges.png").stat().st_size > 10_000
+    assert "gauges.png" in Path(page).read_text()

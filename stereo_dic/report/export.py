@@ -13,7 +13,8 @@ frame share the tracker grid, so their fields are merged by point index into one
 Files, under ``out_dir`` (never outside it; names come from frame numbers only):
 - ``csv/frame_NNNNN.csv``: one header row ``name [unit]``, one row per point, NaN as an empty
   cell (spreadsheets skip it; ``numpy.genfromtxt`` reads it as NaN); ``csv/frames.csv`` lists
-  frame, stamp and file;
+  frame, stamp and file; ``csv/gauges.csv`` (when the run has gauges, docs/gauges.md): one
+  row per pair, ``stamp_ns`` and every gauge and load channel ``<gauge>/<channel> [unit]``;
 - ``vtk/frame_NNNNN.vts``: a VTK XML structured grid (rows x cols x 1) in the reference
   configuration (3D: ``x - dx`` etc. in metres; 2D: the left reference pixel position, z = 0),
   every field as point data (base64 binary), a ``displacement`` vector for ParaView's
@@ -45,6 +46,7 @@ import numpy as np
 
 from stereo_dic.core.files import write_atomic
 from stereo_dic.errors import BagError, InputError
+from stereo_dic.report.run_data import ChannelSeries, read_gauges
 from stereo_dic.report.run_status import RunStatus, read_run_status, run_folder
 from stereo_dic.ros import topics
 
@@ -379,6 +381,32 @@ class ExportSummary:
     status: RunStatus = RunStatus("unknown")
 
 
+def gauge_unit(channel: str) -> str:
+    """The unit of a gauge or load channel, from its name (docs/gauges.md)."""
+    base = channel.rsplit("/", 1)[-1].removesuffix("_sigma")
+    if channel.startswith("load/"):
+        return "N" if base == "force" else "Pa"
+    if base in ("valid", "n_valid", "n_total"):
+        return ""
+    if base.startswith(("length", "end", "d")) or base[-2:] in ("_x", "_y", "_z"):
+        return "m"
+    return "1"  # strains, as fractions
+
+
+def gauges_csv(gauges: ChannelSeries) -> str:
+    """``stamp_ns`` and one column per channel, NaN as an empty cell."""
+    names = list(gauges.channels)
+    head = ["stamp_ns", *(f"{n} [{gauge_unit(n)}]" if gauge_unit(n) else n for n in names)]
+    lines = [",".join(head)]
+    for i, stamp in enumerate(gauges.stamps):
+        cells = [str(int(stamp))]
+        for n in names:
+            v = gauges.channels[n][i]
+            cells.append("" if not np.isfinite(v) else f"{v:.9g}")
+        lines.append(",".join(cells))
+    return "\n".join(lines) + "\n"
+
+
 def _check_formats(formats: Iterable[str]) -> tuple[str, ...]:
     chosen = tuple(dict.fromkeys(formats))
     bad = [f for f in chosen if f not in FORMATS]
@@ -457,6 +485,10 @@ def _write_frames(bag: Path, out: _OutputDir, chosen: tuple[str, ...], status: R
     if "csv" in chosen:
         text = _comment(note) + "\n".join(index_rows) + "\n"
         files["csv"].append(out.write_bytes(text.encode(), "csv", "frames.csv"))
+        gauges = read_gauges(bag, namespace)
+        if gauges is not None:
+            text = _comment(note) + gauges_csv(gauges)
+            files["csv"].append(out.write_bytes(text.encode(), "csv", "gauges.csv"))
     if "vtk" in chosen:
         files["vtk"].append(out.write_bytes(pvd_bytes(pvd, status), "vtk", "series.pvd"))
     return files, count

@@ -294,6 +294,57 @@ def probe_figure(run: RunData, probes: Sequence[tuple[float, float]], out_png: s
     return _save(fig, out_png)
 
 
+#: the strain a gauge kind shows against time and load (docs/gauges.md)
+GAUGE_STRAINS = {"extensometer": ("strain",), "gauge": ("exx", "eyy", "e1"), "field": ("max_e1",)}
+
+
+def gauges_figure(run: RunData, out_png: str | Path, *, x_axis: str = "auto") -> Path | None:
+    """The gauges' strains against time (with their 1-sigma band) and, when the run has the
+    machine's load, the stress (or force) against each gauge's strain; None without gauges."""
+    g = run.gauges
+    if g is None or not g.gauge_names:
+        return None
+    x, xlabel = time_axis(run, x_axis)
+    if len(x) != len(g.stamps):  # the gauges' own stamps when they do not match the frames
+        x, xlabel = (g.stamps - g.stamps[0]) * 1e-9, "time [s]"
+    stress = np.isfinite(g.get("load/stress")).any()
+    load = g.get("load/stress") * 1e-6 if stress else g.get("load/force") * 1e-3
+    has_load = np.isfinite(load).any()
+    fig = Figure(figsize=(10, 3.8 * (1 + has_load) + 0.4), dpi=DPI, layout="constrained")
+    axes = fig.subplots(1 + has_load, 1, squeeze=False)[:, 0]
+    lines = []
+    for name in g.gauge_names:
+        for ch in _gauge_strain_channels(g, name):
+            if not np.isfinite(g.get(f"{name}/{ch}")).any():
+                continue  # never valid: its reason is in dic/gauges/status
+            lines.append((f"{name} {ch}" if ch != "strain" else name, g.get(f"{name}/{ch}"),
+                          g.get(f"{name}/{ch}_sigma")))
+    for label, values, sigma in lines:
+        (line,) = axes[0].plot(x, 1e6 * values, marker=".", label=label)
+        axes[0].fill_between(x, 1e6 * (values - sigma), 1e6 * (values + sigma), alpha=0.2,
+                             color=line.get_color(), lw=0)
+    axes[0].set_ylabel("strain [microstrain]")
+    axes[0].set_xlabel(xlabel)
+    axes[0].set_title("gauges: extensometer strain, strain-gauge means, field maximum "
+                      "(band: 1 sigma; gaps: invalid)")
+    if has_load:
+        for label, values, _ in lines:
+            axes[1].plot(100 * values, load, marker=".", label=label)
+        axes[1].set_xlabel("strain [%]")
+        axes[1].set_ylabel("engineering stress [MPa]" if stress else "force [kN]")
+        axes[1].set_title("load against strain (the machine's load paired by stamp)")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        if lines:
+            ax.legend(fontsize=8, loc="best")
+    return _save(fig, out_png)
+
+
+def _gauge_strain_channels(g, name: str) -> list[str]:
+    return [ch for chans in GAUGE_STRAINS.values() for ch in chans
+            if f"{name}/{ch}" in g.channels]
+
+
 def quality_figure(run: RunData, out_png: str | Path, *, x_axis: str = "auto") -> Path:
     """Valid fraction, mean ZNCC and epipolar residual per frame; frames with warnings marked."""
     x, xlabel = time_axis(run, x_axis)

@@ -85,6 +85,11 @@ def write_report(run: RunData, out_dir: str | Path, *,
     curves = [_Figure(figures.strain_curves_figure(run, out / "strain_curves.png",
                                                    x_axis=settings.x_axis),
                       "Mean and extreme strain and displacement of the valid points per frame.")]
+    gauges_png = figures.gauges_figure(run, out / "gauges.png", x_axis=settings.x_axis)
+    if gauges_png is not None:
+        curves.append(_Figure(gauges_png, "The gauges (extensometers, strain gauges, field "
+                              "maximum) per pair and, with the machine's load, against it "
+                              "(docs/gauges.md)."))
     if settings.probes:
         curves.append(_Figure(figures.probe_figure(run, settings.probes, out / "probes.png",
                                                    fields=fields, x_axis=settings.x_axis),

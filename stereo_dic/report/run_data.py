@@ -78,6 +78,54 @@ class CloudSeries:
 
 
 @dataclass
+class ChannelSeries:
+    """Named scalar channels per pair (the gauges and the load): ``channels`` name -> (F,)
+    float, NaN where a channel was absent at a pair (a gauge added later) or invalid."""
+
+    stamps: np.ndarray
+    channels: dict[str, np.ndarray]
+
+    @property
+    def gauge_names(self) -> list[str]:
+        """Gauge names in first-seen order (``load/...`` is the machine, not a gauge)."""
+        names = [c.split("/", 1)[0] for c in self.channels if "/" in c]
+        return [n for n in dict.fromkeys(names) if n != "load"]
+
+    def get(self, name: str) -> np.ndarray:
+        return self.channels.get(name, np.full(len(self.stamps), np.nan))
+
+
+def channel_series(rows: list[tuple[int, list[str], list[float]]]) -> ChannelSeries | None:
+    """Per-pair (stamp, names, values) rows, in any order, as aligned columns."""
+    if not rows:
+        return None
+    rows = sorted(rows, key=lambda r: r[0])
+    names = list(dict.fromkeys(n for _, ns, _ in rows for n in ns))
+    col = {n: i for i, n in enumerate(names)}
+    table = np.full((len(rows), len(names)), np.nan)
+    for i, (_, ns, vs) in enumerate(rows):
+        table[i, [col[n] for n in ns]] = vs
+    return ChannelSeries(np.array([r[0] for r in rows], dtype=np.int64),
+                         {n: table[:, j] for n, j in col.items()})
+
+
+def read_gauges(bag: Path, namespace: str = "/stereo") -> ChannelSeries | None:
+    """The gauges of a results bag: ``dic/gauges/load`` (with the load) when it holds every
+    pair of ``dic/gauges``, else ``dic/gauges``; None without gauges."""
+    from stereo_dic.ros.bag import bag_topics, read_messages
+    from stereo_dic.ros.image import stamp_to_ns
+    present = bag_topics(bag)
+    found = {}
+    for rel in ("dic/gauges/load", "dic/gauges"):
+        topic = f"{namespace.rstrip('/')}/{rel}"
+        if topic in present:
+            found[rel] = [(stamp_to_ns(m.header.stamp), list(m.name), list(m.position))
+                          for _, _, m in read_messages(bag, [topic])]
+    load, plain = found.get("dic/gauges/load", []), found.get("dic/gauges", [])
+    return channel_series(load if load and len(load) >= len(plain) else plain)
+
+
+@dataclass
 class RunData:
     """Everything the report shows about one run."""
 
@@ -87,6 +135,7 @@ class RunData:
     calibration: dict[str, Any] | None = None  # report.json of the calibration, if any
     results_dir: Path | None = None
     status: RunStatus | None = None  # how complete the run is (None: not read from a folder)
+    gauges: ChannelSeries | None = None  # gauges and load per pair (docs/gauges.md)
 
     def __post_init__(self) -> None:
         unknown = set(self.series) - set(ROLES)
@@ -292,7 +341,7 @@ def load_run(results_dir: str | Path, *, namespace: str = "/stereo",
         reference = _input_bag_reference(root, summary, namespace)
     return RunData(series=series, summary_frames=list(summary.get("frames", []) or []),
                    reference_image=reference, calibration=find_calibration(root, summary),
-                   results_dir=root, status=status)
+                   results_dir=root, status=status, gauges=read_gauges(bag, namespace))
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
