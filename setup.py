@@ -4,7 +4,8 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = "stereo_dic"
-NODES = ("calibration_node", "tracker_node", "stereo_node", "strain_node", "gauges_node")
+NODES = ("calibration_node", "tracker_node", "stereo_node", "strain_node", "gauges_node",
+         "gauges_fast_node")
 
 setup(
     name=PACKAGE,

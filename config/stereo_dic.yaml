@@ -268,6 +268,11 @@
     # rate of the load-strain curve image (0 = off; drawn only while subscribed)
     curve.rate_hz: 2.0
 
+/stereo/gauges_fast_node:
+  ros__parameters:
+    # max stamp difference of a stereo pair (s; 0 = the same stamp), as the stereo node's [read-only: a change needs a new reference, set it at start]
+    sync_slop: 0.0
+
 /stereo/calibration_node:
   ros__parameters:
     # calibration target kind (one of: chessboard, charuco, circles, acircles) [read-only: a change needs a new reference, set it at start]

@@ -215,3 +215,35 @@ def test_export_and_report_carry_the_gauges(processed, tmp_path):
     page = build_report(processed, out_dir=tmp_path / "report")
     assert (tmp_path / "report" / "gauges.png").stat().st_size > 10_000
     assert "gauges.png" in Path(page).read_text()
+
+
+def test_fast_path_gives_the_full_field_values_at_every_pair(tensile):
+    """The fast path tracks only the extensometer's and probe's nodes (from the latched
+    reference, seeds and definitions) and finds what the full field finds."""
+    from rclpy.parameter import Parameter
+
+    from stereo_dic.nodes import graph
+    from stereo_dic.nodes.offline import OfflineGraph
+    bag, _ = tensile
+    out = []
+    with OfflineGraph(graph.stereo_graph(fast_gauges=True)) as g:
+        g.bus.listeners.append(lambda t, m: out.append((t, m)))
+        results = g.node("gauges_node").set_parameters([
+            Parameter("gauges.ext", value=EXT), Parameter("gauges.pr", value=PROBE),
+            Parameter("gauges.sg", value=GAUGE)])
+        assert all(r.successful for r in results)
+        for topic, _, msg in read_messages(bag):
+            g.deliver(topic, msg)
+        fast_node = g.node("gauges_fast_node")
+        assert 0 < len(fast_node.fast.nodes) < 60  # two ends and a probe, not the grid
+    full = {stamp_to_ns(m.header.stamp): _channels(m) for t, m in out
+            if t == "/stereo/dic/gauges"}
+    fast = {stamp_to_ns(m.header.stamp): _channels(m) for t, m in out
+            if t == "/stereo/dic/gauges/fast"}
+    # from the pair after the reference on (the seeds it starts from come with that pair)
+    assert sorted(fast) == sorted(full)[1:]
+    for stamp, c in fast.items():
+        assert "sg/exx" not in c and c["ext/valid"] == 1
+        assert c["ext/strain"] == pytest.approx(full[stamp]["ext/strain"], abs=1e-6)
+        for ax in "xyz":
+            assert c[f"pr/d{ax}"] == pytest.approx(full[stamp][f"pr/d{ax}"], abs=1e-7)

@@ -18,6 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--with-calibration-node", action="store_true",
                         help="also start calibration_node (views, ~/calibrate, camera_info)")
     parser.add_argument("--mono", action="store_true", help="2D DIC: left camera only")
+    parser.add_argument("--fast-gauges", action="store_true",
+                        help="also the extensometers and probes at every camera frame "
+                             "(dic/gauges/fast, docs/gauges.md)")
     parser.add_argument("--namespace", default="/stereo")
 
 
@@ -31,7 +34,8 @@ def run(args: argparse.Namespace) -> int:
     doc = load_params_file(args.params)  # fail early, with one line, on a bad params file
     specs = (graph.mono_graph(tiles=args.tiles) if args.mono else
              graph.stereo_graph(tiles=args.tiles, calibration_dir=args.calibration,
-                                with_calibration_node=args.with_calibration_node))
+                                with_calibration_node=args.with_calibration_node,
+                                fast_gauges=args.fast_gauges))
     if not args.processes:  # node processes check their params-file themselves
         nodes = catalog.graph_parameter_specs(s.name for s in specs)
         for problem in params_file_problems(doc, nodes, args.namespace):

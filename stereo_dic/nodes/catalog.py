@@ -18,6 +18,7 @@ import yaml
 
 from stereo_dic.nodes import (
     calibration_node,
+    gauges_fast_node,
     gauges_node,
     stereo_node,
     strain_node,
@@ -109,6 +110,7 @@ def all_node_specs() -> dict[str, list[ParamSpec]]:
         "stereo_node": stereo_node.parameter_specs(),
         "strain_node": strain_node.parameter_specs(),
         "gauges_node": gauges_node.parameter_specs(),
+        "gauges_fast_node": gauges_fast_node.parameter_specs(),
         "calibration_node": calibration_node.parameter_specs(),
     }
 

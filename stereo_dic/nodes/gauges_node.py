@@ -53,6 +53,7 @@ GAUGES = "dic/gauges"
 STATUS = "dic/gauges/status"
 LOAD_OUT = "dic/gauges/load"
 CURVE = "dic/gauges/curve"
+DEFINITIONS = "dic/gauges/definitions"  # latched: the fast path follows the same gauges
 WRENCH, FORCE = topics.REL_LOAD_WRENCH, topics.REL_LOAD_FORCE
 AXES = ("x", "y", "z", "norm")
 KEEP_CLOUDS = 8  # points clouds waiting for their strain
@@ -114,6 +115,8 @@ class GaugesNode(DicNode):
         self.add_output(STATUS, DiagnosticArray, RESULT_QOS)
         self.add_output(LOAD_OUT, JointState, RESULT_QOS)
         self.add_output(CURVE, Image, qos.overlay_qos())
+        self.add_output(DEFINITIONS, DiagnosticArray, LATCHED_QOS)
+        self._announce()
         self._curve_timer = None
         self._schedule_curve()
 
@@ -150,7 +153,16 @@ class GaugesNode(DicNode):
                 return SetParametersResult(successful=False, reason=str(exc))
         with self._lock:
             self.gauges = proposed
+        if hasattr(self, "outputs") and DEFINITIONS in self.outputs:
+            self._announce()
         return SetParametersResult(successful=True)
+
+    def _announce(self) -> None:
+        """Latch the gauge definitions (name -> text) for the fast path and the record."""
+        status = diagnostics.status(f"{self.get_namespace().rstrip('/')}/{self.get_name()}/"
+                                    "definitions", diagnostics.OK, "gauge definitions",
+                                    {n: d.text for n, d in self.gauges.gauges.items()})
+        self.emit(DEFINITIONS, diagnostics.array(self.get_clock().now().to_msg(), [status]))
 
     def _load_settings(self) -> dict:
         p = self.params

@@ -17,6 +17,7 @@ from typing import Any
 
 from stereo_dic.nodes.calibration_node import CalibrationNode
 from stereo_dic.nodes.common import NAMESPACE, ignore_interrupts
+from stereo_dic.nodes.gauges_fast_node import GaugesFastNode
 from stereo_dic.nodes.gauges_node import GaugesNode
 from stereo_dic.nodes.parameters import load_params_file, overrides_for
 from stereo_dic.nodes.stereo_node import StereoNode
@@ -24,7 +25,8 @@ from stereo_dic.nodes.strain_node import StrainNode
 from stereo_dic.nodes.tracker_node import TrackerNode
 
 NODE_CLASSES = {"tracker": TrackerNode, "stereo": StereoNode, "strain": StrainNode,
-                "calibration": CalibrationNode, "gauges": GaugesNode}
+                "calibration": CalibrationNode, "gauges": GaugesNode,
+                "gauges_fast": GaugesFastNode}
 
 
 @dataclass(frozen=True)
@@ -45,8 +47,10 @@ OVERLAYS_OFF = {"overlay.rate_hz": 0.0}
 
 
 def stereo_graph(*, tiles: int = 1, calibration_dir: str | None = None,
-                 with_calibration_node: bool = False, overlays: bool = True) -> list[NodeSpec]:
-    """Trackers (``tiles`` per camera), stereo and strain nodes, optionally calibration.
+                 with_calibration_node: bool = False, overlays: bool = True,
+                 fast_gauges: bool = False) -> list[NodeSpec]:
+    """Trackers (``tiles`` per camera), stereo, strain and gauges nodes, optionally
+    calibration and the gauges' fast path (live only: offline every pair has the full field).
 
     ``overlays=False`` switches the live overlays off whatever the params-file says
     (``process`` without ``--overlays``)."""
@@ -62,6 +66,8 @@ def stereo_graph(*, tiles: int = 1, calibration_dir: str | None = None,
     specs.append(NodeSpec("stereo", "stereo_node", stereo))
     specs.append(NodeSpec("strain", "strain_node", {"mode": "3d"}))
     specs.append(NodeSpec("gauges", "gauges_node", {}))
+    if fast_gauges:
+        specs.append(NodeSpec("gauges_fast", "gauges_fast_node", {}))
     if with_calibration_node:
         specs.append(NodeSpec("calibration", "calibration_node", {}))
     return specs

@@ -56,5 +56,9 @@ def gauges_node() -> None:
     spin("gauges")
 
 
+def gauges_fast_node() -> None:
+    spin("gauges_fast")
+
+
 if __name__ == "__main__":
     spin(sys.argv[1], sys.argv)
