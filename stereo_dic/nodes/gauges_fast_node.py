@@ -40,6 +40,15 @@ from stereo_dic.ros.sync import PairSynchronizer
 FAST = "dic/gauges/fast"
 
 
+def serial_kernels() -> None:
+    """The fast path's own process runs the tracking kernels on its own thread: its solves
+    are a few hundred points, where the kernel pool's hand-off costs more than it gains
+    (13 against 20 ms per pair at 1224x1024, docs/gauges.md), and the other core is left to
+    the full field. Not in a composed graph: there the pool serves every tracker."""
+    import numba
+    numba.config.NUMBA_NUM_THREADS = 1
+
+
 def parameter_specs() -> list[ParamSpec]:
     return [ParamSpec("sync_slop", 0.0, "max stamp difference of a stereo pair (s; 0 = the "
                       "same stamp), as the stereo node's", 0.0, 1.0, read_only=True)]

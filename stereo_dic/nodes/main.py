@@ -23,6 +23,9 @@ def spin(kind: str, args: list[str] | None = None) -> None:
     use_large_image_transport()  # before rclpy starts DDS
     rclpy.init(args=args)
     node = None
+    if kind == "gauges_fast":
+        from stereo_dic.nodes.gauges_fast_node import serial_kernels
+        serial_kernels()
     try:
         node = NODE_CLASSES[kind]()
         warn_unknown_parameters(node)

@@ -99,7 +99,7 @@ def _end(d: GaugeDefinition, grid: GaugeGrid, pair: PairFields, k: int):
         return None, (f"point {k + 1}: {len(ok)} of {len(near)} neighbouring points valid "
                       f"(needs {need})"), len(ok), len(near)
     coords = grid.coordinates(d.frame)[ok]
-    fit = local_fit(coords, np.c_[pair.reference_xyz[ok], pair.displacement[ok]], point)
+    fit = local_fit(coords, np.hstack([pair.reference_xyz[ok], pair.displacement[ok]]), point)
     if not np.all(np.isfinite(fit.value)):
         return None, f"point {k + 1}: its valid neighbours are collinear", len(ok), len(near)
     return fit, "", len(ok), len(near)

@@ -38,6 +38,9 @@ class GaugeGrid:
         self.valid = np.asarray(self.valid, dtype=bool).ravel()
         self._steps = {f: _grid_step(self.coordinates(f)[self.valid]) for f in ("pixels",
                                                                                    "specimen")}
+        # the grid never changes: a gauge's support is looked up once, not at every pair
+        self._near: dict[tuple[float, float, str], np.ndarray] = {}
+        self._problems: dict[GaugeDefinition, str | None] = {}
 
     def coordinates(self, frame: str) -> np.ndarray:
         """(N, 2) node positions in a gauge frame (``pixels`` or ``specimen``)."""
@@ -48,9 +51,13 @@ class GaugeGrid:
 
     def neighbours(self, point: np.ndarray, frame: str) -> np.ndarray:
         """Indices of the reference-valid nodes near ``point`` (the interpolation support)."""
-        c = self.coordinates(frame)
-        d = np.hypot(c[:, 0] - point[0], c[:, 1] - point[1])
-        return np.flatnonzero(self.valid & (d <= NEIGHBOUR_RADIUS_STEPS * self.step(frame)))
+        key = (float(point[0]), float(point[1]), frame)
+        if key not in self._near:
+            c = self.coordinates(frame)
+            d = np.hypot(c[:, 0] - point[0], c[:, 1] - point[1])
+            self._near[key] = np.flatnonzero(
+                self.valid & (d <= NEIGHBOUR_RADIUS_STEPS * self.step(frame)))
+        return self._near[key]
 
     def inside(self, polygon: np.ndarray, frame: str) -> np.ndarray:
         """Indices of the reference-valid nodes inside ``polygon``."""
@@ -61,6 +68,11 @@ class GaugeGrid:
     def problem(self, d: GaugeDefinition) -> str | None:
         """Why ``d`` cannot be measured on this grid (outside the image, off the grid), else
         None."""
+        if d not in self._problems:
+            self._problems[d] = self._problem(d)
+        return self._problems[d]
+
+    def _problem(self, d: GaugeDefinition) -> str | None:
         if d.frame == "specimen" and not self.specimen:
             return "specimen coordinates need the points in the specimen frame (output_frame)"
         if not np.isfinite(self.step(d.frame)):
@@ -127,12 +139,16 @@ def local_fit(coords: np.ndarray, values: np.ndarray, point: np.ndarray) -> Loca
     nan = np.full(m, np.nan)
     if n < MIN_FIT_POINTS:
         return LocalFit(nan, nan, n, n)
-    scale = float(np.max(np.abs(coords - point))) or 1.0
-    X = np.c_[np.ones(n), (coords - point) / scale]  # the value at the point is coefficient 0
-    coef, _, rank, _ = np.linalg.lstsq(X, values, rcond=None)
-    if rank < 3:
+    offsets = coords - point
+    scale = float(np.abs(offsets).max()) or 1.0
+    X = np.empty((n, 3))
+    X[:, 0] = 1.0  # the value at the point is coefficient 0
+    X[:, 1:] = offsets / scale
+    normal = X.T @ X
+    if np.linalg.det(normal) < 1e-9 * n ** 3:  # collinear support: no plane
         return LocalFit(nan, nan, n, n)
+    inverse = np.linalg.inv(normal)
+    coef = inverse @ (X.T @ values)
     resid = values - X @ coef
-    s2 = np.sum(resid ** 2, axis=0) / (n - 3)
-    leverage = float(np.linalg.inv(X.T @ X)[0, 0])
-    return LocalFit(coef[0], np.sqrt(s2 * leverage), n, n)
+    s2 = np.einsum("ij,ij->j", resid, resid) / (n - 3)
+    return LocalFit(coef[0], np.sqrt(s2 * inverse[0, 0]), n, n)
