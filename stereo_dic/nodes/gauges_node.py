@@ -94,7 +94,7 @@ class GaugesNode(DicNode):
     def __init__(self, *, name: str = "gauges_node", **node_kwargs) -> None:
         node_kwargs.setdefault("allow_undeclared_parameters", True)  # gauges.<name>
         super().__init__(name, parameter_specs(), **node_kwargs)
-        self._lock = threading.Lock()  # the gauge set, swapped whole by a parameter change
+        self._lock = threading.RLock()  # the gauge set, swapped whole by a parameter change
         self.gauges = GaugeSet()
         self.add_on_set_parameters_callback(self._on_set)
         self._declare_given_gauges()
@@ -135,27 +135,33 @@ class GaugesNode(DicNode):
                     self.get_logger().error(f"{pname}: {exc}")
 
     def _on_set(self, params) -> SetParametersResult:
-        """Validate every gauge of the change on a copy; swap the copy in when all are fine."""
-        proposed = GaugeSet(dict(self.gauges.gauges), self.gauges.grid)
-        for p in params:
-            if not p.name.startswith(GAUGE_PREFIX):
-                if not (self.has_parameter(p.name) or is_known_parameter(p.name, set())):
-                    return SetParametersResult(successful=False, reason=(
-                        f"{p.name!r} is not a parameter of this node (gauges are "
-                        f"{GAUGE_PREFIX}<name>)"))
-                continue
-            if not isinstance(p.value, str):
-                return SetParametersResult(successful=False,
-                                           reason=f"{p.name} must be a string")
-            try:
-                proposed.set(p.name[len(GAUGE_PREFIX):], p.value)
-            except InputError as exc:
-                return SetParametersResult(successful=False, reason=str(exc))
+        """Validate every gauge of the change on a copy; swap the copy in when all are fine
+        (under the lock: the worker may be setting the grid of the current set)."""
         with self._lock:
+            proposed = GaugeSet(dict(self.gauges.gauges), self.gauges.grid)
+            reason = self._apply(proposed, params)
+            if reason:
+                return SetParametersResult(successful=False, reason=reason)
             self.gauges = proposed
         if hasattr(self, "outputs") and DEFINITIONS in self.outputs:
             self._announce()
         return SetParametersResult(successful=True)
+
+    def _apply(self, proposed: GaugeSet, params) -> str | None:
+        """Set the gauges of ``params`` in ``proposed``; the first reason to refuse, if any."""
+        for p in params:
+            if not p.name.startswith(GAUGE_PREFIX):
+                if not (self.has_parameter(p.name) or is_known_parameter(p.name, set())):
+                    return (f"{p.name!r} is not a parameter of this node (gauges are "
+                            f"{GAUGE_PREFIX}<name>)")
+                continue
+            if not isinstance(p.value, str):
+                return f"{p.name} must be a string"
+            try:
+                proposed.set(p.name[len(GAUGE_PREFIX):], p.value)
+            except InputError as exc:
+                return str(exc)
+        return None
 
     def _announce(self) -> None:
         """Latch the gauge definitions (name -> text) for the fast path and the record."""
@@ -199,6 +205,10 @@ class GaugesNode(DicNode):
         points = self._points.pop(stamp_to_ns(msg.header.stamp), None)
         if points is None:
             return
+        if not self.gauges.gauges:  # nothing to publish; the grid, once, to check new gauges
+            if self.gauges.grid is None and self._ids_px:
+                self.worker.submit("grid", lambda: self._ensure_grid(points, msg), lane="grid")
+            return
         self.worker.submit("gauges", lambda: self._evaluate(points, msg), lane="gauges",
                            dropped=lambda: self.health.dropped(cause="busy"))
 
@@ -219,12 +229,8 @@ class GaugesNode(DicNode):
     def _evaluate(self, points: PointCloud2, strain: PointCloud2) -> None:
         self._refresh()
         t0 = now_s()
-        pair = pair_fields(points, strain)
-        with self._lock:
-            gauges = self.gauges
-            if gauges.grid is None and self._ids_px:
-                gauges.grid = self._grid(points, pair)
-        values = gauges.evaluate(pair)
+        pair = self._ensure_grid(points, strain)
+        values = self.gauges.evaluate(pair)
         self.last_values = values
         stamp = points.header.stamp
         self.emit(GAUGES, joint_state(stamp, points.header.frame_id, *flatten(values)))
@@ -235,6 +241,14 @@ class GaugesNode(DicNode):
         ok = [v.valid for v in values]
         self.health.frame_done(processing_s=now_s() - t0, latency_s=now_s() - t0,
                                valid_fraction=float(np.mean(ok)) if ok else float("nan"))
+
+    def _ensure_grid(self, points: PointCloud2, strain: PointCloud2) -> PairFields:
+        """The pair's arrays; the first pair after a reference also gives the grid."""
+        pair = pair_fields(points, strain)
+        with self._lock:
+            if self.gauges.grid is None and self._ids_px:
+                self.gauges.grid = self._grid(points, pair)
+        return pair
 
     def _grid(self, points: PointCloud2, pair: PairFields) -> GaugeGrid:
         n = len(pair.valid)
