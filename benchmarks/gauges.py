@@ -126,7 +126,7 @@ def run_case(size: tuple[int, int], points: int, rate_hz: float, seconds: float,
         "fast_node": {k: v for k, v in fast_diag.items() if k.startswith(("dropped", "frames",
                                                                           "processing"))},
         "nodes": sorted(procs), "load_average_before": load_before,
-        **({"log": log[-4000:]} if not done else {}),
+        **({"log": log[-6000:]} if len(done) < 10 else {}),
     }
 
 

@@ -19,6 +19,7 @@ from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2
 from stereo_dic.core.gauges.definitions import parse_gauge
 from stereo_dic.core.gauges.fast import FastGauges, FastReference
 from stereo_dic.core.gauges.gauge_set import flatten
+from stereo_dic.core.stereo import triangulation
 from stereo_dic.errors import InputError
 from stereo_dic.nodes import clouds
 from stereo_dic.nodes.common import (
@@ -60,6 +61,8 @@ class GaugesFastNode(DicNode):
     def __init__(self, *, name: str = "gauges_fast_node", **node_kwargs) -> None:
         super().__init__(name, parameter_specs(), **node_kwargs)
         self.fast = FastGauges()
+        self.warm_up(self.fast.settings, given_points=True)  # before subscribing (docs/live.md)
+        triangulation.warm_up()
         self._latched: dict[str, object] = {}
         self._grid_tiles: dict[int, dict] = {}  # id -> (x, y) of the left grid
         self._definitions: dict[str, str] = {}
@@ -68,7 +71,7 @@ class GaugesFastNode(DicNode):
         for side in ("left", "right"):
             self.add_input(f"{side}/image_raw", Image, self._image(side), IMAGE_QOS,
                            adaptive=True)
-            self.add_input(f"{side}/camera_info", CameraInfo, self._keep(f"{side}_info"),
+            self.add_input(f"{side}/camera_info", CameraInfo, self._keep_info(f"{side}_info"),
                            CAMERA_INFO_QOS)
             self.add_input(f"{side}/dic/reference_image", Image,
                            self._keep(f"{side}_reference"), LATCHED_QOS)
@@ -82,6 +85,17 @@ class GaugesFastNode(DicNode):
         def callback(msg) -> None:
             self._latched[key] = msg
             self._set_up()
+        return callback
+
+    def _keep_info(self, key: str):
+        """camera_info may come with every image: a new set-up only when it changes."""
+        keep = self._keep(key)
+
+        def callback(msg: CameraInfo) -> None:
+            old = self._latched.get(key)
+            if old is None or (tuple(old.k), tuple(old.d), tuple(old.p)) != (
+                    tuple(msg.k), tuple(msg.d), tuple(msg.p)):
+                keep(msg)
         return callback
 
     def on_grid(self, msg: PointCloud2) -> None:
@@ -123,9 +137,13 @@ class GaugesFastNode(DicNode):
                 gauges.append(parse_gauge(name, text))
             except InputError as exc:
                 self.reject(str(exc))
+        t0 = now_s()
         self._problems = self.fast.set_reference(ref, gauges)
         for p in self._problems:
             self.notice(f"fast path: {p}")
+        self.get_logger().info(f"fast path: {len(self.fast.gauges)} gauges on "
+                               f"{len(self.fast.nodes)} grid nodes, set up in "
+                               f"{now_s() - t0:.2f} s")
 
     # ------------------------------------------------------------ the pairs
     def _image(self, side: str):
