@@ -9,9 +9,15 @@ subscriber (this process) records when each left image arrives and when its dic/
 and dic/points arrive: latency = gauge value received - image received. Figures over the
 pairs more than ``--warmup`` s after the reference pair.
 
-    .venv/bin/python benchmarks/gauges.py [--quick] [--seconds S]
+Then, in this process alone, the core of the fast path (``core.gauges.fast.FastGauges``, the
+same 8 gauges, the kernels serial as in the node's process and on the kernel pool): wall and
+CPU time per stereo pair over ``--pairs`` pairs of the plate, the reference set up from the
+closed-form right partners of the grid (what the stereo match gives). CPU time per pair is
+what the fast path costs whatever else runs; the live figures depend on the machine's load.
 
-``--quick``: 1224 x 1024 only. Prints a table, writes benchmarks/results/gauges.json.
+    .venv/bin/python benchmarks/gauges.py [--quick] [--seconds S] [--core-only]
+
+``--quick``: 1224 x 1024 only. Prints tables, writes benchmarks/results/gauges.json.
 """
 from __future__ import annotations
 
@@ -130,6 +136,73 @@ def run_case(size: tuple[int, int], points: int, rate_hz: float, seconds: float,
     }
 
 
+def core_case(size: tuple[int, int], points: int, pairs: int) -> dict:
+    """Wall and CPU ms per pair of FastGauges.track on the plate (module doc)."""
+    import numba
+    from live import grid_step
+
+    from stereo_dic.core.gauges.definitions import parse_gauge
+    from stereo_dic.core.gauges.fast import FastGauges, FastReference
+    from stereo_dic.core.tracking.grid import make_grid
+    from stereo_dic.synthetic.plate_stream import PlateMotion, PlateStream, rigid_motions
+    from stereo_dic.synthetic.render import intersect_plane
+    from stereo_dic.synthetic.rig import default_rig
+    width, height = size
+    step, _ = grid_step(width, height, points)
+    rig = default_rig(width, height, field_width=0.13)
+    plate = PlateStream(rig, field_width=0.13)
+    left_px = make_grid((height, width), subset_size=21, step=step).points
+    n = rig.left.undistort_normalized(left_px)
+    X, Y = intersect_plane(rig.left, n[:, 0], n[:, 1], np.eye(3), np.zeros(3))
+    right_px = rig.right.project(np.c_[X, Y, np.zeros(len(X))])
+    ref = FastReference(plate.image(rig.left, PlateMotion(), seed=0),
+                        plate.image(rig.right, PlateMotion(), seed=1), left_px, right_px,
+                        np.ones(len(left_px), bool), rig)
+    doc = gauge_params(width, height, step).split("gauges:\n", 1)[1]
+    gauges = [parse_gauge(*(s.strip().strip("'") for s in line.split(":", 1)))
+              for line in doc.splitlines() if line.strip()]
+    frames = [(plate.image(rig.left, m, seed=2 * k + 2), plate.image(rig.right, m, seed=2 * k + 3))
+              for k, m in enumerate(rigid_motions(pairs, step_m=(4e-6, 2e-6, 6e-6),
+                                                  stretch_step=2e-5))]
+    out = {"image": f"{width}x{height}", "gauges": len(gauges), "pairs": pairs}
+    threads = numba.config.NUMBA_NUM_THREADS
+    for label, n_threads in (("serial", 1), ("pool", threads)):
+        numba.config.NUMBA_NUM_THREADS = n_threads
+        fast = FastGauges()
+        problems = fast.set_reference(ref, gauges)
+        fast.track(*frames[0])  # the first pair seeds (a cold start), not counted
+        wall, cpu, valid = [], [], []
+        for left, right in frames[1:]:
+            t0, c0 = time.perf_counter(), time.process_time()
+            values = fast.track(left, right)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+            valid.append(np.mean([v.valid for v in values]))
+        out[label] = {"threads": n_threads, "nodes": int(len(fast.nodes)),
+                      "trackers_per_camera": len(fast._trackers), "problems": problems,
+                      "wall_ms": {k: float(1e3 * np.percentile(wall, q)) for k, q in
+                                  (("median", 50), ("p95", 95), ("max", 100))},
+                      "cpu_ms_median": float(1e3 * np.median(cpu)),
+                      "valid_fraction": float(np.mean(valid))}
+    numba.config.NUMBA_NUM_THREADS = threads
+    out["load_average"] = os.getloadavg()
+    return out
+
+
+def core_table(results: list[dict]) -> str:
+    rows = ["| image | gauges | grid nodes tracked | kernels | wall ms per pair median / p95 "
+            "/ max | CPU ms per pair | valid |", "|---|---|---|---|---|---|---|"]
+    for r in results:
+        for label in ("serial", "pool"):
+            c = r[label]
+            w = c["wall_ms"]
+            rows.append(f"| {r['image']} | {r['gauges']} | {c['nodes']} | {label} "
+                        f"({c['threads']} thread{'s' if c['threads'] > 1 else ''}) | "
+                        f"{w['median']:.1f} / {w['p95']:.1f} / {w['max']:.1f} | "
+                        f"{c['cpu_ms_median']:.1f} | {c['valid_fraction']:.2f} |")
+    return "\n".join(rows)
+
+
 def table(results: list[dict]) -> str:
     rows = ["| image | points/camera (full) | camera Hz | fast path Hz | full field Hz | "
             "latency median / p95 / max (ms) | valid |", "|---|---|---|---|---|---|---|"]
@@ -151,15 +224,24 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=25.0)
     parser.add_argument("--warmup", type=float, default=4.0)
     parser.add_argument("--rate-hz", type=float, default=50.0)
+    parser.add_argument("--pairs", type=int, default=40, help="core: pairs tracked per case")
+    parser.add_argument("--core-only", action="store_true", help="the in-process core only")
     args = parser.parse_args()
-    results = []
-    with tempfile.TemporaryDirectory(prefix="gauges_bench_") as tmp:
-        for size, points in CASES[:1] if args.quick else CASES:
-            results.append(run_case(size, points, args.rate_hz, args.seconds, args.warmup,
-                                    Path(tmp)))
-            print(table(results[-1:]), flush=True)
-    print(table(results))
-    RESULTS.write_text(json.dumps({"cases": results, "command": " ".join(sys.argv),
+    cases = CASES[:1] if args.quick else CASES
+    results, core = [], []
+    for size, points in cases:
+        core.append(core_case(size, points, args.pairs))
+        print(core_table(core[-1:]), flush=True)
+    if not args.core_only:
+        with tempfile.TemporaryDirectory(prefix="gauges_bench_") as tmp:
+            for size, points in cases:
+                results.append(run_case(size, points, args.rate_hz, args.seconds,
+                                        args.warmup, Path(tmp)))
+                print(table(results[-1:]), flush=True)
+    print(core_table(core))
+    if results:
+        print(table(results))
+    RESULTS.write_text(json.dumps({"core": core, "cases": results, "command": " ".join(sys.argv),
                                    "cpus": os.cpu_count()}, indent=1) + "\n")
     return 0
 
