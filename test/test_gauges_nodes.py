@@ -190,6 +190,12 @@ def test_gauges_added_and_moved_at_run_time_apply_from_the_next_pair(tensile):
                     (wrong,) = node.set_parameters([Parameter("gauge.typo", value="probe 1 1")])
                     assert not wrong.successful and "not a parameter" in wrong.reason
             g.deliver(topic, msg)
+        node.publish_health()  # the once-a-second summary on /diagnostics
+    (summary,) = [s for t, m in out if t == "/diagnostics" for s in m.status
+                  if s.name == "/stereo/gauges_node/gauges"]
+    values = {kv.key: kv.value for kv in summary.values}
+    assert summary.message == "2 gauges valid" and values["gauges"] == "ext, pr"
+    assert int(values["load_samples"]) == 86 and values["grid"] == "ready"  # 100 Hz, 0.85 s
     gauges = [m for t, m in out if t == "/stereo/dic/gauges"]
     assert len(gauges) == FRAMES
     lengths = [_channels(m)["ext/length0"] for m in gauges]
