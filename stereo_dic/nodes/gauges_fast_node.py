@@ -41,13 +41,20 @@ from stereo_dic.ros.sync import PairSynchronizer
 FAST = "dic/gauges/fast"
 
 
-def serial_kernels() -> None:
-    """The fast path's own process runs the tracking kernels on its own thread: its solves
-    are a few hundred points, where the kernel pool's hand-off costs more than it gains
-    (13 against 20 ms per pair at 1224x1024, docs/gauges.md), and the other core is left to
-    the full field. Not in a composed graph: there the pool serves every tracker."""
+def own_process_settings() -> None:
+    """The fast path in its own process: the tracking kernels on its own thread (its solves
+    are a few hundred points, where the kernel pool's hand-off costs more than it gains:
+    docs/gauges.md), and, where the system allows it, a scheduling priority above the full
+    field's (nice -5): a test controller waits for this value, the full field drops pairs by
+    itself when the cores are short. Not in a composed graph, whose process runs every node."""
+    import os
+
     import numba
     numba.config.NUMBA_NUM_THREADS = 1
+    try:
+        os.nice(-5)
+    except OSError:
+        pass  # an unprivileged user keeps the default priority
 
 
 def parameter_specs() -> list[ParamSpec]:

@@ -24,8 +24,8 @@ def spin(kind: str, args: list[str] | None = None) -> None:
     rclpy.init(args=args)
     node = None
     if kind == "gauges_fast":
-        from stereo_dic.nodes.gauges_fast_node import serial_kernels
-        serial_kernels()
+        from stereo_dic.nodes.gauges_fast_node import own_process_settings
+        own_process_settings()
     try:
         node = NODE_CLASSES[kind]()
         warn_unknown_parameters(node)
