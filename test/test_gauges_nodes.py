@@ -225,12 +225,13 @@ def test_export_and_report_carry_the_gauges(processed, tmp_path):
 
 def test_fast_path_gives_the_full_field_values_at_every_pair(tensile):
     """The fast path tracks only the extensometer's and probe's nodes (from the latched
-    reference, seeds and definitions) and finds what the full field finds."""
+    reference, seeds and definitions) and finds what the full field finds. (The bag without
+    the load: no load messages either.)"""
     from rclpy.parameter import Parameter
 
     from stereo_dic.nodes import graph
     from stereo_dic.nodes.offline import OfflineGraph
-    bag, _ = tensile
+    bag = tensile[0].parent / "plain"
     out = []
     with OfflineGraph(graph.stereo_graph(fast_gauges=True)) as g:
         g.bus.listeners.append(lambda t, m: out.append((t, m)))
@@ -242,6 +243,7 @@ def test_fast_path_gives_the_full_field_values_at_every_pair(tensile):
             g.deliver(topic, msg)
         fast_node = g.node("gauges_fast_node")
         assert 0 < len(fast_node.fast.nodes) < 60  # two ends and a probe, not the grid
+    assert not [t for t, _ in out if t == "/stereo/dic/gauges/load"]
     full = {stamp_to_ns(m.header.stamp): _channels(m) for t, m in out
             if t == "/stereo/dic/gauges"}
     fast = {stamp_to_ns(m.header.stamp): _channels(m) for t, m in out

@@ -235,9 +235,10 @@ class GaugesNode(DicNode):
         stamp = points.header.stamp
         self.emit(GAUGES, joint_state(stamp, points.header.frame_id, *flatten(values)))
         self.emit(STATUS, diagnostics.array(stamp, self._statuses(values)))
-        for paired in self.pairer.add_pair(stamp_to_ns(stamp), (stamp, points.header.frame_id,
-                                                                values)):
-            self._emit_load(paired)
+        if self.pairer.active:  # a run without a testing machine has no load messages
+            for paired in self.pairer.add_pair(stamp_to_ns(stamp),
+                                               (stamp, points.header.frame_id, values)):
+                self._emit_load(paired)
         ok = [v.valid for v in values]
         self.health.frame_done(processing_s=now_s() - t0, latency_s=now_s() - t0,
                                valid_fraction=float(np.mean(ok)) if ok else float("nan"))
