@@ -255,3 +255,38 @@ def test_fast_path_gives_the_full_field_values_at_every_pair(tensile):
         assert c["ext/strain"] == pytest.approx(full[stamp]["ext/strain"], abs=1e-6)
         for ax in "xyz":
             assert c[f"pr/d{ax}"] == pytest.approx(full[stamp][f"pr/d{ax}"], abs=1e-7)
+
+
+def test_curve_image_is_published_live_while_subscribed():
+    """The load-strain curve goes out as rgb8 on dic/gauges/curve when someone listens."""
+    import time
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import Image
+
+    from stereo_dic.nodes.gauges_node import CURVE, GaugesNode
+    from stereo_dic.ros import qos
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        node = GaugesNode(context=ctx, namespace=f"/curve_{id(ctx)}")
+        assert node.outputs[CURVE].get_subscription_count() == 0
+        node.publish_curve()  # nobody listens: nothing drawn
+        got = []
+        viewer = rclpy.create_node("viewer", context=ctx)
+        viewer.create_subscription(Image, node.fq(CURVE), got.append, qos.overlay_qos())
+        for i in range(20):
+            node.curve.add("ext", 1e-4 * i, 3e6 * i)
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(node)
+        executor.add_node(viewer)
+        deadline = time.monotonic() + 10
+        while not got and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.1)  # the node's 2 Hz timer draws it
+        assert got and got[0].encoding == "rgb8" and got[0].width == 640
+        node.destroy_node()
+        viewer.destroy_node()
+    finally:
+        ctx.try_shutdown()
