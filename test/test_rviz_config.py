@@ -49,7 +49,7 @@ def test_the_clouds_are_coloured_by_dz_and_e1_and_the_overlays_are_there():
     assert strain["Channel Name"] == "e1" and "e1" in clouds.STRAIN_FIELDS
     overlays = {t for t, d in displays.items() if d["Class"].endswith("/Image")}
     assert overlays == {"/stereo/left/dic/overlay3d", "/stereo/left/dic/overlay",
-                        "/stereo/right/dic/overlay"}
+                        "/stereo/right/dic/overlay", "/stereo/dic/gauges/curve"}
     # results are reliable: a best-effort RViz subscription would match, but say what it is
     assert {d["Topic"]["Reliability Policy"] for d in displays.values()} == {"Reliable"}
 
