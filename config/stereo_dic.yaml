@@ -251,6 +251,28 @@
     # frames of the causal moving average of displacements (1 = off)
     temporal_frames: 1
 
+/stereo/gauges_node:
+  ros__parameters:
+    # force component of load/wrench and load/force taken as the load (norm: the magnitude) (one of: x, y, z, norm)
+    load.axis: z
+    # factor on the load (e.g. -1 when tension reads negative)
+    load.scale: 1.0
+    # the machine's clock minus the cameras' (s): a load sample stamped t belongs to the pair at t - offset
+    load.stamp_offset_s: 0.0
+    # specimen cross-section (m^2) for the engineering stress = load / cross-section (0 = no stress)
+    load.cross_section_m2: 0.0
+    # stream time a pair waits for a load sample after it before it goes out without load
+    load.wait_s: 1.0
+    # a longer gap between load samples gives no load
+    load.max_gap_s: 0.5
+    # rate of the load-strain curve image (0 = off; drawn only while subscribed)
+    curve.rate_hz: 2.0
+
+/stereo/gauges_fast_node:
+  ros__parameters:
+    # max stamp difference of a stereo pair (s; 0 = the same stamp), as the stereo node's [read-only: a change needs a new reference, set it at start]
+    sync_slop: 0.0
+
 /stereo/calibration_node:
   ros__parameters:
     # calibration target kind (one of: chessboard, charuco, circles, acircles) [read-only: a change needs a new reference, set it at start]

@@ -56,6 +56,7 @@ class BagInputs:
     present: dict[str, tuple[str, int]]
     rename: dict[str, str] = field(default_factory=dict)
     lossy: tuple[str, ...] = ()  # JPEG image topics
+    load_topics: tuple[str, ...] = ()  # the testing machine's load, when the bag has it
 
     def count(self, topic: str | None) -> int:
         return self.present.get(topic, ("", 0))[1] if topic else 0
@@ -185,7 +186,11 @@ def _inputs(present: dict, left: str, right: str | None, namespace: str) -> BagI
     rename = {left: graph_name(left, "left"), left_info: ns_topic["left_info"]}
     if right is not None:
         rename.update({right: graph_name(right, "right"), right_info: ns_topic["right_info"]})
-    return BagInputs(right is not None, left, right, left_info, right_info, present, rename)
+    load = tuple(t for t in (topics.absolute(r, namespace) for r in (topics.REL_LOAD_WRENCH,
+                                                                     topics.REL_LOAD_FORCE))
+                 if t in present)
+    return BagInputs(right is not None, left, right, left_info, right_info, present, rename,
+                     load_topics=load)
 
 
 def camera_remaps(left_topic: str | None, right_topic: str | None) -> dict[str, str]:

@@ -23,6 +23,9 @@ def spin(kind: str, args: list[str] | None = None) -> None:
     use_large_image_transport()  # before rclpy starts DDS
     rclpy.init(args=args)
     node = None
+    if kind == "gauges_fast":
+        from stereo_dic.nodes.gauges_fast_node import own_process_settings
+        own_process_settings()
     try:
         node = NODE_CLASSES[kind]()
         warn_unknown_parameters(node)
@@ -50,6 +53,14 @@ def strain_node() -> None:
 
 def calibration_node() -> None:
     spin("calibration")
+
+
+def gauges_node() -> None:
+    spin("gauges")
+
+
+def gauges_fast_node() -> None:
+    spin("gauges_fast")
 
 
 if __name__ == "__main__":
