@@ -4,7 +4,7 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = "stereo_dic"
-NODES = ("calibration_node", "tracker_node", "stereo_node", "strain_node")
+NODES = ("calibration_node", "tracker_node", "stereo_node", "strain_node", "recorder_node")
 
 setup(
     name=PACKAGE,

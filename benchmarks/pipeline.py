@@ -243,8 +243,8 @@ def profile_case(bag: Path, params: Path, out: Path) -> dict:
                     callbacks[i] = timed(node.get_name(), cb)
 
     offline.LocalBus.attach = attach
-    original_call = offline._Recorder.__call__
-    offline._Recorder.__call__ = timed("results writer", original_call)
+    original_call = offline.ResultsRecorder.__call__
+    offline.ResultsRecorder.__call__ = timed("results writer", original_call)
     profiler = cProfile.Profile()
     t0, c0 = time.perf_counter(), time.process_time()
     profiler.enable()

@@ -185,7 +185,7 @@
     resume: false
     # pairs whose rays miss by more than this (px) are invalid
     max_reprojection_px: 2.0
-    # compute image sharpness and brightness (for the defocus and lighting warnings) every n-th pair, reusing them in between (about 50 ms per 1 Mpx pair); 0 = never
+    # compute image sharpness and brightness (for the defocus and lighting warnings) every n-th pair, reusing them in between (about 20 ms per 1 Mpx pair); 0 = never
     image_statistics_every: 5
     # a requested track not received within this time gives its pair up (the cameras are asked for the next one)
     track_timeout_s: 2.0
@@ -281,4 +281,29 @@
     sync_slop: 0.0
     # offer only every n-th pair to the detector (CPU)
     every_nth: 1
+
+/stereo/recorder_node:
+  ros__parameters:
+    # test folder the node records into (input/, results/, summary.json, job.json, calibration/); empty: record nothing [read-only: a change needs a new reference, set it at start]
+    out_dir: ''
+    # identifies one start of the graph (stereo-dic run and the launch file set it): a restarted recorder of the same run continues its folder [read-only: a change needs a new reference, set it at start]
+    run_id: ''
+    # take up a test folder that holds a recording already (its input, results and summary move to session-<n>/) [read-only: a change needs a new reference, set it at start]
+    continue_test: false
+    # which graph is recorded (one of: stereo, 2d) [read-only: a change needs a new reference, set it at start]
+    mode: stereo
+    # the calibration folder the graph uses (copied to calibration/); empty: the first camera_info of each camera [read-only: a change needs a new reference, set it at start]
+    calibration_dir: ''
+    # the params-file the graph runs with (its hash goes into job.json) [read-only: a change needs a new reference, set it at start]
+    params_file: ''
+    # tracker instances per camera (job.json) [read-only: a change needs a new reference, set it at start]
+    tiles: 1
+    # more input topics to record, comma-separated (relative to the namespace unless absolute), e.g. a load cell's [read-only: a change needs a new reference, set it at start]
+    extra_topics: ''
+    # messages waiting for the disk beyond this (MB) are not recorded (counted on /diagnostics); the graph is never slowed [read-only: a change needs a new reference, set it at start]
+    queue_mb: 512
+    # summary.json is rewritten this often while the test runs (status running, with a heartbeat) [read-only: a change needs a new reference, set it at start]
+    summary_period_s: 2.0
+    # largest stamp difference (s) of a left/right pair, as the stereo node's (for the count of unpaired images) [read-only: a change needs a new reference, set it at start]
+    sync_slop: 0.0
 

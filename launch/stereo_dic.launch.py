@@ -1,10 +1,19 @@
 """Launch the stereo_dic graph on a rig with a full ROS 2 install (launch_ros).
 
     ros2 launch stereo_dic stereo_dic.launch.py [params_file:=...] [namespace:=/stereo]
-        [tiles:=1] [calibration:=true]
+        [tiles:=1] [calibration:=true] [out:=TEST_DIR [continue:=true]]
+
+``out:=TEST_DIR`` records the test as `stereo-dic run --out TEST_DIR` does (recorder_node,
+docs/record.md) and gives the trackers and the stereo node their state folder in
+``TEST_DIR/state``; without it they keep it in a temporary folder of this launch. Either way
+a node that dies is respawned and resumes the test's reference.
 
 Without the launch package, `stereo-dic run [--processes]` starts the same graph.
 """
+import tempfile
+import uuid
+from pathlib import Path
+
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
@@ -19,7 +28,12 @@ def _nodes(context):
     namespace = LaunchConfiguration("namespace").perform(context)
     tiles = int(LaunchConfiguration("tiles").perform(context))
     with_calibration = LaunchConfiguration("calibration").perform(context).lower() == "true"
+    out = LaunchConfiguration("out").perform(context)
+    continue_test = LaunchConfiguration("continue").perform(context).lower() == "true"
     params = [params_file] if params_file else []
+    state_root = (str(Path(out).resolve() / "state") if out
+                  else tempfile.mkdtemp(prefix="stereo_dic_state_"))
+    state = {"state_dir": state_root, "resume": True}  # each node in state_root/<its name>
 
     def node(executable, name, fixed):
         # respawn: a node that dies takes up the current reference by itself (docs/live.md)
@@ -32,11 +46,18 @@ def _nodes(context):
         for i in range(tiles):
             name = f"{camera}_tracker" if tiles == 1 else f"{camera}_tracker_{i}"
             actions.append(node("tracker_node", name, {"camera": camera, "tile_index": i,
-                                                       "tile_count": tiles}))
-    actions.append(node("stereo_node", "stereo_node", {"tile_count": tiles}))
+                                                       "tile_count": tiles, **state}))
+    actions.append(node("stereo_node", "stereo_node", {"tile_count": tiles, **state}))
     actions.append(node("strain_node", "strain_node", {"mode": "3d"}))
     if with_calibration:
         actions.append(node("calibration_node", "calibration_node", {}))
+    if out:
+        # run_id: a respawned recorder of this launch continues its own folder
+        recorder = {"out_dir": str(Path(out).resolve()), "run_id": uuid.uuid4().hex,
+                    "tiles": tiles, "continue_test": continue_test}
+        if params_file:
+            recorder["params_file"] = params_file
+        actions.append(node("recorder_node", "recorder_node", recorder))
     return actions
 
 
@@ -50,5 +71,9 @@ def generate_launch_description() -> LaunchDescription:
                               description="tracker instances per camera"),
         DeclareLaunchArgument("calibration", default_value="false",
                               description="also start calibration_node"),
+        DeclareLaunchArgument("out", default_value="",
+                              description="test folder to record the test into (empty: none)"),
+        DeclareLaunchArgument("continue", default_value="false",
+                              description="go on with the test in out:= that holds one already"),
         OpaqueFunction(function=_nodes),
     ])

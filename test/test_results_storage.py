@@ -19,8 +19,9 @@ from nodes_helpers import OUTPUTS, assert_same_cloud, outputs_by_stamp, process_
 from nodes_scene import PlateMotion, make_stereo_bag
 from rosbags.rosbag2 import Reader
 
-from stereo_dic.nodes import resume
 from stereo_dic.nodes.offline import process_bag as process_in_this_process
+from stereo_dic.record import folder as run_folder
+from stereo_dic.record import results as resume
 from stereo_dic.ros.bag import BagWriter, read_messages, typestore
 
 pytestmark = pytest.mark.ros
@@ -49,8 +50,8 @@ def sqlite_run(bag, tmp_path_factory):
 def test_the_results_are_an_mcap_bag_that_rosbags_reads(default_run, sqlite_run):
     results = default_run / "results"
     assert sorted(p.name for p in results.iterdir()) == ["metadata.yaml", "results.mcap"]
-    assert not (default_run / resume.STAGING).exists()
-    assert not (default_run / resume.INTERRUPTED).exists()
+    assert not (default_run / run_folder.STAGING).exists()
+    assert not (default_run / run_folder.INTERRUPTED).exists()
     assert json.loads((default_run / "summary.json").read_text())["results_storage"] == "mcap"
     meta = yaml.safe_load((results / "metadata.yaml").read_text())
     assert meta["rosbag2_bagfile_information"]["storage_identifier"] == "mcap"
@@ -82,7 +83,7 @@ class Killed(BaseException):
 
 
 def _stop_at(monkeypatch, step: str) -> None:
-    """Raise ``Killed`` at ``step`` of ``resume.finish_results``."""
+    """Raise ``Killed`` at ``step`` of ``record.results.finish_results``."""
     if step == "copying":
         real_write = BagWriter.write_raw
 
@@ -132,7 +133,7 @@ def test_a_run_stopped_while_its_mcap_is_written_is_refused_then_resumed(
     assert run_cli(capfd, "process", bag, "--out", out, "--quiet", "--resume").rc == 0
     assert sorted(p.name for p in (out / "results").iterdir()) == ["metadata.yaml",
                                                                     "results.mcap"]
-    assert not (out / resume.STAGING).exists() and not (out / resume.INTERRUPTED).exists()
+    assert not (out / run_folder.STAGING).exists() and not (out / run_folder.INTERRUPTED).exists()
     a, b = outputs_by_stamp(default_run / "results"), outputs_by_stamp(out / "results")
     for topic, fields in OUTPUTS.items():
         assert sorted(a[topic]) == sorted(b[topic]) and len(a[topic]) == N_FRAMES, topic

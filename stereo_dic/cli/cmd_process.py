@@ -10,7 +10,7 @@ fewer than half of the input's pairs processed is an error unless ``--allow-inco
 folder of images (or of ``left/`` and ``right/`` image folders) is first converted into the
 input bag ``OUT/input`` as ``stereo-dic images-to-bag`` would.
 ``--storage mcap`` (default) or ``sqlite3`` is the finished results bag's storage (written as
-sqlite3 while the run goes on, see ``stereo_dic.nodes.resume``).
+sqlite3 while the run goes on, see ``stereo_dic.record.results``).
 The results bag also holds the first left image (the reference), so ``stereo-dic report``
 needs only the output folder. ``--export csv vtk npz`` writes ``OUT/export/<format>/`` at the
 end (``stereo_dic.report.export.export_run``); ``--overlays`` records the live overlays.
@@ -68,9 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from stereo_dic.errors import InputError
-    from stereo_dic.nodes.inputs import describe_drops
     from stereo_dic.nodes.offline import process_bag
-    from stereo_dic.nodes.resume import check_output_dir
+    from stereo_dic.record.folder import check_output_dir
+    from stereo_dic.record.ledger import describe_drops
 
     if args.tiles < 1:
         raise InputError("--tiles must be at least 1")

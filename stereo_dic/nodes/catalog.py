@@ -16,7 +16,13 @@ from collections.abc import Iterable, Mapping, Sequence
 
 import yaml
 
-from stereo_dic.nodes import calibration_node, stereo_node, strain_node, tracker_node
+from stereo_dic.nodes import (
+    calibration_node,
+    recorder_node,
+    stereo_node,
+    strain_node,
+    tracker_node,
+)
 from stereo_dic.nodes.parameters import (
     ParamSpec,
     is_known_parameter,
@@ -101,6 +107,7 @@ def all_node_specs() -> dict[str, list[ParamSpec]]:
         "stereo_node": stereo_node.parameter_specs(),
         "strain_node": strain_node.parameter_specs(),
         "calibration_node": calibration_node.parameter_specs(),
+        "recorder_node": recorder_node.parameter_specs(),
     }
 
 

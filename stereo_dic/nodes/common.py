@@ -106,24 +106,26 @@ class DicNode(Node):
         return self.resolve_topic_name(topic)
 
     def add_input(self, topic: str, msg_type: type, callback: Callable[[Any], None],
-                  profile: QoSProfile, *, adaptive: bool = False) -> None:
+                  profile: QoSProfile, *, adaptive: bool = False, raw: bool = False) -> None:
         """Subscribe ``topic``; ``adaptive``: a camera topic whose publishers may offer either
-        reliability (the subscription is made again when one it cannot match appears)."""
+        reliability (the subscription is made again when one it cannot match appears);
+        ``raw``: the callback gets the CDR bytes (the recorder; never on the offline bus)."""
         guarded = self.guard(callback, topic)
-        self.inputs.append(Input(self.fq(topic), msg_type, guarded, _latched(profile)))
-        self._subscribe(topic, msg_type, guarded, profile, adaptive)
+        if not raw:
+            self.inputs.append(Input(self.fq(topic), msg_type, guarded, _latched(profile)))
+        self._subscribe(topic, msg_type, guarded, profile, adaptive, raw)
 
-    def _subscribe(self, topic, msg_type, callback, profile, adaptive) -> None:
+    def _subscribe(self, topic, msg_type, callback, profile, adaptive, raw=False) -> None:
         events = None
         if adaptive:
             events = SubscriptionEventCallbacks(
                 incompatible_qos=lambda info: self._resubscribe(topic, msg_type, callback,
-                                                                profile))
+                                                                profile, raw))
         self._inputs_by_topic[topic] = self.create_subscription(
-            msg_type, topic, callback, profile, event_callbacks=events,
+            msg_type, topic, callback, profile, event_callbacks=events, raw=raw,
             qos_overriding_options=QoSOverridingOptions.with_default_policies())
 
-    def _resubscribe(self, topic, msg_type, callback, profile) -> None:
+    def _resubscribe(self, topic, msg_type, callback, profile, raw=False) -> None:
         """A publisher appeared whose QoS the subscription cannot match (a best-effort camera
         met a subscription made while only reliable ones, or none, were known): make it again
         from a timer (not inside its own event), now resolved against every publisher."""
@@ -133,7 +135,7 @@ class DicNode(Node):
             old = self._inputs_by_topic.pop(topic, None)
             if old is not None:
                 self.destroy_subscription(old)
-            self._subscribe(topic, msg_type, callback, profile, True)
+            self._subscribe(topic, msg_type, callback, profile, True, raw)
             self.get_logger().info(f"{topic}: subscription made again to match its "
                                    "publishers' reliability")
         timer = self.create_timer(0.05, again)

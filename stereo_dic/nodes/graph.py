@@ -18,12 +18,15 @@ from typing import Any
 from stereo_dic.nodes.calibration_node import CalibrationNode
 from stereo_dic.nodes.common import NAMESPACE, ignore_interrupts
 from stereo_dic.nodes.parameters import load_params_file, overrides_for
+from stereo_dic.nodes.recorder_node import RecorderNode
 from stereo_dic.nodes.stereo_node import StereoNode
 from stereo_dic.nodes.strain_node import StrainNode
 from stereo_dic.nodes.tracker_node import TrackerNode
 
 NODE_CLASSES = {"tracker": TrackerNode, "stereo": StereoNode, "strain": StrainNode,
-                "calibration": CalibrationNode}
+                "calibration": CalibrationNode, "recorder": RecorderNode}
+#: the nodes that keep a reference state (``state_dir`` + ``resume``, nodes/resume.py)
+STATEFUL_KINDS = ("tracker", "stereo")
 
 
 @dataclass(frozen=True)
@@ -44,11 +47,14 @@ OVERLAYS_OFF = {"overlay.rate_hz": 0.0}
 
 
 def stereo_graph(*, tiles: int = 1, calibration_dir: str | None = None,
-                 with_calibration_node: bool = False, overlays: bool = True) -> list[NodeSpec]:
+                 with_calibration_node: bool = False, overlays: bool = True,
+                 state_root: str | Path | None = None) -> list[NodeSpec]:
     """Trackers (``tiles`` per camera), stereo and strain nodes, optionally calibration.
 
     ``overlays=False`` switches the live overlays off whatever the params-file says
-    (``process`` without ``--overlays``)."""
+    (``process`` without ``--overlays``). ``state_root``: every node that keeps a reference
+    state does so in ``<state_root>/<node name>`` and resumes it when it is started again
+    (``with_state``)."""
     off = {} if overlays else OVERLAYS_OFF
     specs = []
     for camera in ("left", "right"):
@@ -62,11 +68,13 @@ def stereo_graph(*, tiles: int = 1, calibration_dir: str | None = None,
     specs.append(NodeSpec("strain", "strain_node", {"mode": "3d"}))
     if with_calibration_node:
         specs.append(NodeSpec("calibration", "calibration_node", {}))
-    return specs
+    return with_state(specs, state_root)
 
 
-def mono_graph(*, scale: float = 1.0, tiles: int = 1, overlays: bool = True) -> list[NodeSpec]:
-    """2D DIC: the left tracker(s) and the strain node in 2D mode."""
+def mono_graph(*, scale: float = 1.0, tiles: int = 1, overlays: bool = True,
+               state_root: str | Path | None = None) -> list[NodeSpec]:
+    """2D DIC: the left tracker(s) and the strain node in 2D mode (``state_root``: as
+    ``stereo_graph``)."""
     off = {} if overlays else OVERLAYS_OFF
     specs = [NodeSpec("tracker", name, {"camera": "left", "mode": "2d", "tile_index": i,
                                         "tile_count": tiles, **off})
@@ -75,7 +83,36 @@ def mono_graph(*, scale: float = 1.0, tiles: int = 1, overlays: bool = True) -> 
         from stereo_dic.errors import InputError
         raise InputError("a one-camera (2D) job runs one tracker; use --tiles 1")
     specs.append(NodeSpec("strain", "strain_node", {"mode": "2d", "scale": float(scale)}))
-    return specs
+    return with_state(specs, state_root)
+
+
+def with_state(specs: Sequence[NodeSpec], state_root: str | Path | None) -> list[NodeSpec]:
+    """``state_dir=<state_root>`` and ``resume=True`` for the nodes that keep a reference
+    state: each keeps it in ``<state_root>/<node name>`` (``nodes.resume.state_dir_of``), so a
+    node that dies and is started again takes up the test's reference; with nothing saved yet
+    it starts fresh. ``None``: unchanged."""
+    if state_root is None:
+        return list(specs)
+    root = str(Path(state_root).resolve())
+    return [NodeSpec(s.kind, s.name, {**s.params, "state_dir": root, "resume": True})
+            if s.kind in STATEFUL_KINDS else s for s in specs]
+
+
+def recorder_spec(out_dir: str | Path, *, run_id: str, mode: str = "stereo",
+                  calibration_dir: str | None = None, params_file: str | None = None,
+                  tiles: int = 1, continue_test: bool = False,
+                  extra_topics: Sequence[str] = ()) -> NodeSpec:
+    """The recorder node of ``stereo-dic run --out`` (nodes/recorder_node.py)."""
+    params: dict[str, Any] = {"out_dir": str(Path(out_dir).resolve()), "run_id": run_id,
+                              "mode": mode, "tiles": int(tiles),
+                              "continue_test": bool(continue_test)}
+    if extra_topics:
+        params["extra_topics"] = ",".join(extra_topics)
+    if calibration_dir:
+        params["calibration_dir"] = str(Path(calibration_dir).resolve())
+    if params_file:
+        params["params_file"] = str(Path(params_file).resolve())
+    return NodeSpec("recorder", "recorder_node", params)
 
 
 def node_class(kind: str):

@@ -1,4 +1,4 @@
-"""What ``stereo-dic process`` reads from a bag, and what became of every pair it read.
+"""What ``stereo-dic process`` reads from a bag.
 
 ``inspect_bag`` chooses the job explicitly: a bag with the right camera's image topic is a
 stereo job; one without it but with a second image topic or both cameras' camera_info is an
@@ -8,14 +8,10 @@ quietly turn the job into 2D DIC in pixels); otherwise it is a 2D job. ``--left-
 (``BagInputs.rename``), each camera's camera_info being the ``camera_info`` beside its images
 (the image_transport convention).
 
-``PairLedger`` keeps the stamps of the images delivered and, after the run, tells why each
-pair that gave no result was lost: a repeated stamp, a stamp older than the one before (a
-camera clock reset), no image of the other camera, or the nodes' refusal.
+What became of each pair (``PairLedger``) is kept by ``stereo_dic.record.ledger``.
 """
 from __future__ import annotations
 
-import bisect
-from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,16 +22,6 @@ from stereo_dic.ros import topics
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 MODES = ("auto", "stereo", "2d")
-
-#: summary.json's ``dropped_pairs`` keys and what each means
-DROP_CAUSES = {
-    "duplicate_stamp": "a stamp repeated an earlier image's",
-    "stamp_backwards": "a stamp older than the one before (a camera clock reset?)",
-    "no_right_frame": "no right image with the left one's stamp",
-    "no_left_frame": "no left image for a right one",
-    "not_processed": "refused or not tracked by the nodes (summary.json nodes.*.last_error)",
-}
-
 
 @dataclass(frozen=True)
 class BagInputs:
@@ -189,57 +175,3 @@ def record_camera_infos(folder: Path, infos: dict[str, Any]) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     for side, msg in infos.items():
         write_camera_yaml(folder / f"{side}.yaml", msg, side)
-
-
-# ------------------------------------------------------------------------ lost pairs
-
-class PairLedger:
-    """The stamps of the images delivered to the graph, per camera, in arrival order."""
-
-    def __init__(self, stereo: bool, slop_ns: int = 0) -> None:
-        self.stereo = stereo
-        self.slop_ns = slop_ns
-        self.stamps: dict[str, list[int]] = {"left": [], "right": []}
-
-    def add(self, side: str, stamp_ns: int) -> None:
-        self.stamps[side].append(int(stamp_ns))
-
-    @property
-    def pairs(self) -> int:
-        return max(len(self.stamps["left"]), len(self.stamps["right"]))
-
-    def dropped(self, processed: set[int]) -> dict[str, int]:
-        """Cause -> number of pairs that gave no result (keys of ``DROP_CAUSES``); the counts
-        add up to ``pairs - len(processed)``."""
-        right = sorted(set(self.stamps["right"]))
-        causes: Counter[str] = Counter()
-        claimed: set[int] = set()
-        seen: set[int] = set()
-        newest: int | None = None
-        for stamp in self.stamps["left"]:
-            if stamp in processed and stamp not in claimed:
-                claimed.add(stamp)
-            elif stamp in seen:
-                causes["duplicate_stamp"] += 1
-            elif newest is not None and stamp < newest:
-                causes["stamp_backwards"] += 1
-            elif self.stereo and not self._paired(stamp, right):
-                causes["no_right_frame"] += 1
-            else:
-                causes["not_processed"] += 1
-            seen.add(stamp)
-            newest = stamp if newest is None else max(newest, stamp)
-        extra = len(self.stamps["right"]) - len(self.stamps["left"])
-        if self.stereo and extra > 0:
-            causes["no_left_frame"] += extra
-        return dict(causes)
-
-    def _paired(self, stamp: int, others: list[int]) -> bool:
-        i = bisect.bisect_left(others, stamp - self.slop_ns)
-        return i < len(others) and others[i] <= stamp + self.slop_ns
-
-
-def describe_drops(dropped: dict[str, int]) -> str:
-    """'2 duplicate_stamp (a stamp repeated ...), 1 ...' in DROP_CAUSES order."""
-    return ", ".join(f"{dropped[k]} {k} ({text})" for k, text in DROP_CAUSES.items()
-                     if dropped.get(k))

@@ -19,7 +19,8 @@ from stereo_dic.ros.dds import use_large_image_transport
 
 
 def spin(kind: str, args: list[str] | None = None) -> None:
-    """Run one node of ``kind`` (tracker, stereo, strain, calibration) until it is stopped."""
+    """Run one node of ``kind`` (tracker, stereo, strain, calibration, recorder) until it is
+    stopped."""
     use_large_image_transport()  # before rclpy starts DDS
     rclpy.init(args=args)
     node = None
@@ -50,6 +51,10 @@ def strain_node() -> None:
 
 def calibration_node() -> None:
     spin("calibration")
+
+
+def recorder_node() -> None:
+    spin("recorder")
 
 
 if __name__ == "__main__":

@@ -22,22 +22,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from stereo_dic.core.files import write_json
 from stereo_dic.errors import BagError, InputError, StereoDicError
 from stereo_dic.nodes import graph
-from stereo_dic.nodes.common import DIAGNOSTICS_TOPIC, NAMESPACE
-from stereo_dic.nodes.inputs import (
-    BagInputs,
-    PairLedger,
-    check_camera_infos,
-    describe_drops,
-    first_camera_infos,
-    inspect_bag,
-    record_camera_infos,
-)
-from stereo_dic.ros import topics
+from stereo_dic.nodes.common import NAMESPACE
+from stereo_dic.nodes.inputs import BagInputs, check_camera_infos, first_camera_infos, inspect_bag
+from stereo_dic.record import folder as run_folder
+from stereo_dic.record import results as run_results
+from stereo_dic.record.ledger import PairLedger, describe_drops
+from stereo_dic.record.results import FrameRecord, ResultsRecorder
+from stereo_dic.record.summary import summary_document, write_summary
 from stereo_dic.ros.image import stamp_to_ns
 
 Listener = Callable[[str, Any], None]
@@ -205,21 +198,6 @@ class OfflineGraph:
 # -------------------------------------------------------------------------- process_bag
 
 @dataclass
-class FrameRecord:
-    stamp: int
-    valid_fraction: float = math.nan
-    epipolar_rms_px: float = math.nan
-    mean_zncc: float = math.nan
-    warnings: list[str] = field(default_factory=list)
-    max_abs_dz: float = math.nan
-    max_e1: float = math.nan
-
-    def to_dict(self) -> dict:
-        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                for k, v in self.__dict__.items()}
-
-
-@dataclass
 class ProcessResult:
     out_dir: Path
     stereo: bool
@@ -237,87 +215,6 @@ class ProcessResult:
     @property
     def rate_hz(self) -> float:
         return len(self.frames) / self.seconds if self.seconds > 0 else math.nan
-
-
-class _Recorder:
-    """Writes every output message to the results bag and keeps one record per frame."""
-
-    def __init__(self, writer, *, stereo: bool, namespace: str) -> None:
-        self.writer = writer
-        self.stereo = stereo
-        self.frames: dict[int, FrameRecord] = {}
-        ns = namespace.rstrip("/")
-        self.frame_topic = f"{ns}/{topics.REL_POINTS if stereo else topics.REL_LEFT_TRACK}"
-        self.strain_topic = f"{ns}/{topics.REL_STRAIN if stereo else topics.REL_STRAIN2D}"
-        self.done: list[int] = []
-        self.recalibrated: list[dict] = []  # the stereo node's self-recalibrations
-        self.planar: dict | None = None  # its check of reconstruction: planar
-
-    def __call__(self, topic: str, msg: Any) -> None:
-        if topic.endswith(topics.track_request("")):
-            return  # the stereo node's pacing of the trackers: control, not a result
-        stamp = stamp_to_ns(msg.header.stamp)
-        if self.writer is not None:
-            self.writer.write(topic, msg, stamp)
-        if topic == self.frame_topic:
-            self._frame_cloud(stamp, msg)
-        elif topic == self.strain_topic:
-            self._strain_cloud(stamp, msg)
-        elif topic == DIAGNOSTICS_TOPIC:
-            self._diagnostics(stamp, msg)
-
-    def record(self, stamp: int) -> FrameRecord:
-        if stamp not in self.frames:
-            self.frames[stamp] = FrameRecord(stamp)
-            self.done.append(stamp)
-        return self.frames[stamp]
-
-    def _frame_cloud(self, stamp: int, msg) -> None:
-        from stereo_dic.nodes import clouds
-        rec = self.record(stamp)
-        if self.stereo:
-            a, _ = clouds.read(msg, ("dz",))
-            dz = np.abs(a["dz"][a["valid"]])
-            rec.max_abs_dz = float(dz.max()) if dz.size else math.nan
-        else:
-            a, _ = clouds.read(msg, ("zncc",))
-            rec.valid_fraction = float(a["valid"].mean()) if a["valid"].size else 0.0
-            z = a["zncc"][a["valid"]]
-            rec.mean_zncc = float(z.mean()) if z.size else math.nan
-
-    def _strain_cloud(self, stamp: int, msg) -> None:
-        from stereo_dic.nodes import clouds
-        a, _ = clouds.read(msg, ("e1",))
-        e1 = a["e1"][a["valid"]]
-        self.record(stamp).max_e1 = float(e1.max()) if e1.size else math.nan
-
-    def _diagnostics(self, stamp: int, msg) -> None:
-        for status in msg.status:
-            values = {kv.key: kv.value for kv in status.values}
-            if status.name.endswith("/recalibrated"):
-                self.recalibrated.append({"camera": values.get("camera"),
-                                          "angle_deg": _float(values.get("angle_deg")),
-                                          "stamp": int(values.get("stamp", stamp)),
-                                          "rms_px": _float(values.get("rms_px"))})
-            elif status.name.endswith("/planar"):
-                self.planar = {"relative_error": _float(values.get("relative_error")),
-                               "within_budget": values.get("within_budget") == "True",
-                               "summary": status.message}
-            if not status.name.endswith("/pair"):
-                continue
-            rec = self.record(int(values.get("stamp", stamp)))
-            rec.valid_fraction = _float(values.get("valid_fraction"))
-            rec.epipolar_rms_px = _float(values.get("epipolar_rms_px"))
-            rec.mean_zncc = _float(values.get("mean_zncc"))
-            text = values.get("warnings", "")
-            rec.warnings = [w for w in text.split("; ") if w]
-
-
-def _float(text: str | None) -> float:
-    try:
-        return float(text)
-    except (TypeError, ValueError):
-        return math.nan
 
 
 def _progress(done: int, total: int, t0: float, *, stream=sys.stderr) -> None:
@@ -347,7 +244,7 @@ def process_bag(bag: str | Path, out_dir: str | Path, *, calibration_dir: str | 
     copy of the calibration used (the files of ``calibration_dir``, or the bag's camera_info as
     left.yaml and right.yaml). ``overlays``: draw the live overlays too (``overlay.rate_hz``
     per second of the bag's stamps) and record them; off by default, they cost time.
-    ``resume``: continue an interrupted run in ``out_dir`` (see ``stereo_dic.nodes.resume``).
+    ``resume``: continue an interrupted run in ``out_dir`` (see ``stereo_dic.record.results``).
     ``left_topic``/``right_topic``/``mode``: which bag topics and which job
     (``stereo_dic.nodes.inputs.inspect_bag``); ``announce`` gets the line saying which.
     Pairs that give no result are counted by cause in the result and summary.json; fewer
@@ -359,14 +256,13 @@ def process_bag(bag: str | Path, out_dir: str | Path, *, calibration_dir: str | 
     inputs = inspect_bag(bag, namespace, left_topic=left_topic, right_topic=right_topic,
                          mode=mode)
     out = Path(out_dir)
-    from stereo_dic.nodes.resume import RESULT_STORAGES
-    if storage not in RESULT_STORAGES:
-        raise InputError(f"storage must be one of {', '.join(RESULT_STORAGES)}, not {storage!r}")
+    if storage not in run_results.RESULT_STORAGES:
+        raise InputError(f"storage must be one of {', '.join(run_results.RESULT_STORAGES)}, "
+                         f"not {storage!r}")
     _check_calibration(bag, inputs, calibration_dir, scale)
     if write_results:
-        from stereo_dic.nodes import resume as resuming
-        resuming.check_output_dir(out, resume=resume)  # fail before any work is done
-        _calibration_copy_dir(out, calibration_dir, resume=resume)
+        run_folder.check_output_dir(out, resume=resume)  # fail before any work is done
+        run_folder.check_calibration_copy(out, calibration_dir, resume=resume)
     specs = (graph.stereo_graph(tiles=tiles, calibration_dir=calibration_dir,
                                 overlays=overlays) if inputs.stereo
              else graph.mono_graph(scale=scale, tiles=tiles, overlays=overlays))
@@ -388,8 +284,7 @@ def process_bag(bag: str | Path, out_dir: str | Path, *, calibration_dir: str | 
         f"only {len(result.frames)} of {result.pairs_in_input} pairs were processed "
         f"({describe_drops(result.dropped)})")
     if write_results:
-        from stereo_dic.nodes import resume as resuming
-        resuming.finish_results(out, storage)
+        run_results.finish_results(out, storage)
         extra = {**_summary_extra(inputs, result, calibration_dir, scale),
                  "results_storage": storage}
         _write_summary(out / "summary.json", bag, result,
@@ -400,15 +295,12 @@ def process_bag(bag: str | Path, out_dir: str | Path, *, calibration_dir: str | 
     return result
 
 
-CALIBRATION_COPY = "calibration"  # OUT/<this>: the calibration a run used, as files
-
-
 def _summary_extra(inputs: BagInputs, result: ProcessResult, calibration_dir: str | None,
                    scale: float) -> dict:
     extra: dict = {"calibration": str(Path(calibration_dir).resolve()) if calibration_dir
                    else None}
     if inputs.stereo:
-        extra["calibration_copy"] = CALIBRATION_COPY
+        extra["calibration_copy"] = run_folder.CALIBRATION_COPY
         extra["recalibrated"] = result.recalibrated
         if result.planar is not None:
             extra["planar"] = result.planar
@@ -442,33 +334,6 @@ def _check_calibration(bag, inputs: BagInputs, calibration_dir: str | None,
                        "pass --calibration DIR (a folder with left.yaml and right.yaml)")
 
 
-def _calibration_copy_dir(out: Path, calibration_dir: str | None, *, resume: bool) -> None:
-    """Refuse a fresh run whose OUT/calibration holds something else than the calibration
-    used (it would be overwritten by the copy)."""
-    target = out / CALIBRATION_COPY
-    same = calibration_dir is not None and target.resolve() == Path(calibration_dir).resolve()
-    if target.exists() and not same and not resume:
-        raise InputError(f"{target} exists; process keeps a copy of the calibration it uses "
-                         "there, so choose a new --out folder")
-
-
-def _record_calibration(out: Path, calibration_dir: str | None, infos: dict) -> None:
-    """OUT/calibration: the files of ``calibration_dir`` (left.yaml, right.yaml, report.json)
-    or the camera_info the bag carried."""
-    from stereo_dic.core.files import write_atomic
-    target = out / CALIBRATION_COPY
-    if calibration_dir:
-        if target.resolve() == Path(calibration_dir).resolve():
-            return
-        target.mkdir(parents=True, exist_ok=True)
-        for name in ("left.yaml", "right.yaml", "report.json"):
-            src = Path(calibration_dir) / name
-            if src.is_file():
-                write_atomic(target / name, src.read_text(encoding="utf8"))
-    elif infos:
-        record_camera_infos(target, infos)
-
-
 def _check_params_file(params_file: str | None, specs, namespace: str) -> None:
     """InputError for a params-file entry that names no node of the graph, or a parameter
     that node does not have (rclpy would ignore both)."""
@@ -487,18 +352,17 @@ def _check_params_file(params_file: str | None, specs, namespace: str) -> None:
 def _run(bag, out: Path, inputs: BagInputs, specs, infos: dict, job: dict, *,
          write_results: bool, progress) -> ProcessResult:
     """The graph over the bag: results bag, frame records and the ledger of lost pairs."""
-    from stereo_dic.nodes import resume as resuming
     namespace, max_pairs = job["namespace"], job["max_pairs"]
     stereo = inputs.stereo
     fingerprint = None
     # parallel: the two cameras' trackers track each pair at the same time (same results)
     with OfflineGraph(specs, params_file=job["params_file"], namespace=namespace,
                       parallel=True) as g:
-        recorder = _Recorder(None, stereo=stereo, namespace=namespace)
+        recorder = ResultsRecorder(None, stereo=stereo, namespace=namespace)
         slop = g.node("stereo_node").params["sync_slop"] if stereo else 0.0
         ledger = PairLedger(stereo, round(slop * 1e9))
         if write_results:
-            description = resuming.job_description(
+            description = run_folder.job_description(
                 bag, calibration_dir=job["calibration_dir"], params_file=job["params_file"],
                 scale=job["scale"], tiles=job["tiles"], namespace=namespace,
                 max_pairs=max_pairs, input_topics=inputs.image_topics,
@@ -506,18 +370,18 @@ def _run(bag, out: Path, inputs: BagInputs, specs, infos: dict, job: dict, *,
             if job["overlays"]:
                 description["overlays"] = True
             fingerprint = description["input"]
-            recorder.writer = resuming.open_results(out, description, resume=job["resume"],
+            recorder.writer = run_results.open_results(out, description, resume=job["resume"],
                                                     frame_topic=recorder.frame_topic)
         g.bus.listeners.append(recorder)
         try:
             if write_results:
-                _record_calibration(out, job["calibration_dir"], infos)
+                run_folder.record_calibration(out, job["calibration_dir"], infos)
             seconds, lefts = _deliver_bag(g, bag, inputs, recorder, ledger, infos,
                                           max_pairs=max_pairs, progress=progress)
             _raise_if_nothing(g, recorder, stereo)
         except StereoDicError as exc:
             if write_results:
-                resuming.write_failure(out, str(exc), mode="stereo" if stereo else "2d",
+                run_folder.write_failure(out, str(exc), mode="stereo" if stereo else "2d",
                                        frames_processed=len(recorder.frames),
                                        pairs_in_input=ledger.pairs)
             raise
@@ -533,7 +397,7 @@ def _run(bag, out: Path, inputs: BagInputs, specs, infos: dict, job: dict, *,
                          planar=recorder.planar)
 
 
-def _deliver_bag(g: OfflineGraph, bag, inputs: BagInputs, recorder: _Recorder,
+def _deliver_bag(g: OfflineGraph, bag, inputs: BagInputs, recorder: ResultsRecorder,
                  ledger: PairLedger, infos: dict, *, max_pairs: int | None,
                  progress) -> tuple[float, int]:
     """Every image (and camera_info) of the bag to the graph under the graph's topic names;
@@ -575,7 +439,7 @@ def _deliver_bag(g: OfflineGraph, bag, inputs: BagInputs, recorder: _Recorder,
     return seconds, lefts
 
 
-def _raise_if_nothing(g: OfflineGraph, recorder: _Recorder, stereo: bool) -> None:
+def _raise_if_nothing(g: OfflineGraph, recorder: ResultsRecorder, stereo: bool) -> None:
     if recorder.frames:
         return
     reasons = [f"{n.get_name()}: {n.health.last_error}" for n in g.nodes if n.health.last_error]
@@ -585,24 +449,9 @@ def _raise_if_nothing(g: OfflineGraph, recorder: _Recorder, stereo: bool) -> Non
 
 
 def _write_summary(path: Path, bag, result: ProcessResult, extra: dict | None = None) -> None:
-    summary = {
-        "bag": str(bag),
-        "mode": "stereo" if result.stereo else "2d",
-        "status": result.status,
-        **(extra or {}),
-        "pairs_read": result.pairs_in,
-        "pairs_in_input": result.pairs_in_input,
-        "frames_processed": len(result.frames),
-        "dropped_pairs": result.dropped,
-        "processing_rate_hz": result.rate_hz,
-        "seconds": result.seconds,
-        "nodes": result.node_health,
-        "frames": [f.to_dict() for f in result.frames],
-    }
-    write_json(path, summary, default=_json_default)  # a summary.json is only ever complete
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    raise TypeError(type(o))
+    summary = summary_document(
+        bag=str(bag), stereo=result.stereo, status=result.status, extra=extra,
+        pairs_read=result.pairs_in, pairs_in_input=result.pairs_in_input,
+        frames=result.frames, dropped=result.dropped, seconds=result.seconds,
+        nodes=result.node_health)
+    write_summary(path, summary)  # a summary.json of process is only ever complete

@@ -1,4 +1,5 @@
-"""Whether a ``stereo-dic process`` folder holds a finished run, and how much of its input.
+"""Whether a run folder (``stereo-dic process --out`` or a live test of ``stereo-dic run
+--out``) holds a finished run, and how much of its input.
 
 ``process`` writes ``job.json`` first (with the number of pairs in the input), commits every
 result message to ``results/`` as it goes, and writes ``summary.json`` only at the end (or
@@ -10,8 +11,16 @@ result message to ``results/`` as it goes, and writes ``summary.json`` only at t
 - ``unfinished``: job.json without either: interrupted, killed, or still running;
 - ``unknown``: a results bag without job.json and summary.json (not written by ``process``).
 
-Export and report refuse ``failed`` and ``unfinished`` runs unless asked to go ahead, and then
-write ``RunStatus.note()`` into every file; ``partial`` runs are exported with the note.
+A live test writes summary.json while it runs (``status: running`` with a heartbeat,
+``stereo_dic.record.summary``):
+
+- ``running``: its recorder is alive: what is recorded so far, marked incomplete;
+- ``interrupted``: it still says running but its recorder is gone (killed, the machine
+  stopped): what was flushed is intact, the test did not end cleanly.
+
+Export and report refuse ``failed``, ``unfinished`` and ``interrupted`` runs unless asked to
+go ahead, and then write ``RunStatus.note()`` into every file; ``partial`` and ``running``
+runs are exported with the note.
 """
 from __future__ import annotations
 
@@ -20,9 +29,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from stereo_dic.record.summary import RUNNING, writer_alive
 from stereo_dic.ros import topics
 
-ACCEPTED = ("complete", "partial", "unknown")  # exported without --allow-incomplete
+ACCEPTED = ("complete", "partial", "unknown", RUNNING)  # exported without --allow-incomplete
 
 
 @dataclass(frozen=True)
@@ -42,7 +52,7 @@ class RunStatus:
     @property
     def marked(self) -> bool:
         """Whether outputs must say that the run is incomplete."""
-        return self.state in ("partial", "failed", "unfinished")
+        return self.state in ("partial", "failed", "unfinished", RUNNING, "interrupted")
 
     def held(self) -> str:
         what = "frames" if self.mode == "2d" else "pairs"
@@ -57,6 +67,12 @@ class RunStatus:
             return f"PARTIAL run: {self.held()} ({lost or 'some'} lost, see summary.json)"
         if self.state == "failed":
             return f"FAILED run: {self.error or 'see summary.json'}; {self.held()}"
+        if self.state == RUNNING:
+            return (f"RUNNING test: still being recorded, so incomplete; {self.held()} so "
+                    "far")
+        if self.state == "interrupted":
+            return (f"INTERRUPTED test: its recorder stopped without closing it (killed or "
+                    f"crashed); what was recorded until then is intact; {self.held()}")
         if self.state == "unfinished":
             return (f"INCOMPLETE run: it did not finish (no summary.json: interrupted, killed "
                     f"or still running); {self.held()}")
@@ -77,6 +93,13 @@ def read_run_status(root: str | Path, *, namespace: str = topics.NAMESPACE) -> R
     root = Path(root)
     summary, failure, job = (_read(root / n) for n in ("summary.json", "failure.json",
                                                        "job.json"))
+    if summary is not None and summary.get("status") == RUNNING:
+        state = RUNNING if writer_alive(summary) else "interrupted"
+        held = _pairs_held(root / "results", summary.get("mode"), namespace)
+        return RunStatus(state, summary.get("mode"),
+                         held if held is not None else _int(summary.get("frames_processed")),
+                         _int(summary.get("pairs_in_input")),
+                         dict(summary.get("dropped_pairs") or {}))
     if summary is not None:
         state = str(summary.get("status", "complete"))
         pairs_in = summary.get("pairs_in_input", summary.get("pairs_read"))
