@@ -112,3 +112,14 @@ def test_every_module_imports_in_a_fresh_interpreter_in_any_order():
     result = subprocess.run([sys.executable, "-c", code, *names], capture_output=True,
                             text=True, timeout=300, cwd=REPO)
     assert result.returncode == 0, result.stderr[-3000:]
+
+
+def test_the_record_layer_sits_between_ros_and_nodes():
+    """``stereo_dic.record`` (the writer of run folders) imports only ``core``, ``ros`` and
+    ``errors``: ``process`` (nodes) and ``report`` build on it, never the other way round."""
+    allowed = ("stereo_dic.core", "stereo_dic.ros", "stereo_dic.errors", "stereo_dic.record")
+    g = graph()
+    wrong = {m: sorted(d for d in deps if not d.startswith(allowed) and d != "stereo_dic")
+             for m, deps in g.items() if m.startswith("stereo_dic.record")}
+    assert not {m: d for m, d in wrong.items() if d}, wrong
+    assert g["stereo_dic.record.live"], "the graph found no import of the record package"

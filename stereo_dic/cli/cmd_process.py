@@ -60,6 +60,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--export", nargs="+", choices=list(FORMATS), default=[],
                         metavar="FORMAT", help="also write OUT/export/csv, vtk and/or npz files "
                         f"at the end (one or more of {', '.join(FORMATS)})")
+    parser.add_argument("--from-stamp", type=int, default=None, metavar="NS",
+                        help="skip the images stamped before NS (default: the input of a live "
+                        "test folder, TEST_DIR/input, starts at the test's reference pair; 0: "
+                        "every image)")
     parser.add_argument("--overlays", action="store_true",
                         help="draw the live overlays (<camera>/dic/overlay, left/dic/overlay3d "
                         "at overlay.rate_hz per second of the bag) and record them; off by "
@@ -69,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from stereo_dic.errors import InputError
     from stereo_dic.nodes.offline import process_bag
-    from stereo_dic.record.folder import check_output_dir
+    from stereo_dic.record.folder import check_output_dir, live_reference
     from stereo_dic.record.ledger import describe_drops
 
     if args.tiles < 1:
@@ -79,6 +83,11 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     check_output_dir(out, resume=args.resume)  # before an image folder is converted into it
     bag, source = _input_bag(Path(args.bag), out, rate=args.rate, namespace=args.namespace)
+    start_ns = args.from_stamp if args.from_stamp is not None else live_reference(bag)
+    if args.from_stamp is None and start_ns is not None:
+        print(f"the input of a live test: starting at its reference pair {start_ns} "
+              f"({Path(bag).parent / 'summary.json'}; --from-stamp 0 takes every pair)",
+              flush=True)
     result = process_bag(bag, out, calibration_dir=args.calibration,
                          params_file=args.params, scale=args.scale, tiles=args.tiles,
                          namespace=args.namespace, progress=None if args.quiet else sys.stderr,
@@ -86,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
                          left_topic=args.left_topic, right_topic=args.right_topic,
                          mode=args.mode, allow_incomplete=args.allow_incomplete,
                          announce=lambda line: print(line, flush=True), source=source,
-                         storage=args.storage)
+                         storage=args.storage, start_ns=start_ns or None)
     what = "pairs" if result.stereo else "frames"
     if result.dropped:
         print(f"warning: {result.pairs_in_input - len(result.frames)} of "

@@ -236,7 +236,8 @@ def process_bag(bag: str | Path, out_dir: str | Path, *, calibration_dir: str | 
                 left_topic: str | None = None, right_topic: str | None = None,
                 mode: str = "auto", allow_incomplete: bool = False,
                 announce: Callable[[str], None] | None = None,
-                source: dict | None = None, storage: str = "mcap") -> ProcessResult:
+                source: dict | None = None, storage: str = "mcap",
+                start_ns: int | None = None) -> ProcessResult:
     """Run the node graph over ``bag``; write ``out_dir/results`` and ``out_dir/summary.json``.
 
     The results bag also holds the first left image (the reference, one message on
@@ -251,7 +252,10 @@ def process_bag(bag: str | Path, out_dir: str | Path, *, calibration_dir: str | 
     than half of the input's pairs processed raises (after writing the summary, ``status``
     ``failed``) unless ``allow_incomplete``. ``source``: what the bag was made from, kept in
     job.json so that a resume checks it too. ``storage``: of the finished results bag,
-    ``mcap`` or ``sqlite3`` (it is sqlite3 while the run goes on: ``resume.finish_results``).
+    ``mcap`` or ``sqlite3`` (it is sqlite3 while the run goes on:
+    ``record.results.finish_results``).
+    ``start_ns``: the images before the first one stamped at or after it are skipped (the
+    reference pair of a live test, ``record.folder.live_reference``).
     """
     inputs = inspect_bag(bag, namespace, left_topic=left_topic, right_topic=right_topic,
                          mode=mode)
@@ -274,7 +278,7 @@ def process_bag(bag: str | Path, out_dir: str | Path, *, calibration_dir: str | 
         announce(inputs.describe(calibration_dir, scale))
     job = dict(calibration_dir=calibration_dir, params_file=params_file, scale=scale,
                tiles=tiles, namespace=namespace, max_pairs=max_pairs, overlays=overlays,
-               resume=resume, source=source)
+               resume=resume, source=source, start_ns=start_ns)
     result = _run(bag, out, inputs, specs, infos, job, write_results=write_results,
                   progress=progress)
     too_few = len(result.frames) < 0.5 * result.pairs_in_input
@@ -369,6 +373,8 @@ def _run(bag, out: Path, inputs: BagInputs, specs, infos: dict, job: dict, *,
                 mode="stereo" if stereo else "2d", source=job["source"])
             if job["overlays"]:
                 description["overlays"] = True
+            if job["start_ns"] is not None:
+                description["start_ns"] = job["start_ns"]
             fingerprint = description["input"]
             recorder.writer = run_results.open_results(out, description, resume=job["resume"],
                                                     frame_topic=recorder.frame_topic)
@@ -377,7 +383,8 @@ def _run(bag, out: Path, inputs: BagInputs, specs, infos: dict, job: dict, *,
             if write_results:
                 run_folder.record_calibration(out, job["calibration_dir"], infos)
             seconds, lefts = _deliver_bag(g, bag, inputs, recorder, ledger, infos,
-                                          max_pairs=max_pairs, progress=progress)
+                                          max_pairs=max_pairs, progress=progress,
+                                          start_ns=job["start_ns"])
             _raise_if_nothing(g, recorder, stereo)
         except StereoDicError as exc:
             if write_results:
@@ -399,7 +406,7 @@ def _run(bag, out: Path, inputs: BagInputs, specs, infos: dict, job: dict, *,
 
 def _deliver_bag(g: OfflineGraph, bag, inputs: BagInputs, recorder: ResultsRecorder,
                  ledger: PairLedger, infos: dict, *, max_pairs: int | None,
-                 progress) -> tuple[float, int]:
+                 progress, start_ns: int | None = None) -> tuple[float, int]:
     """Every image (and camera_info) of the bag to the graph under the graph's topic names;
     returns (seconds, left images delivered). Closes the results writer."""
     from stereo_dic.ros.bag import read_messages
@@ -410,12 +417,16 @@ def _deliver_bag(g: OfflineGraph, bag, inputs: BagInputs, recorder: ResultsRecor
     t0 = time.perf_counter()
     shown = -1
     lefts = 0
+    started = start_ns is None
     try:
         for side, info in infos.items():  # latched live: before any image
             g.deliver(inputs.graph_topic(getattr(inputs, f"{side}_info")), info)
         for topic, _, msg in read_messages(bag, wanted):
             name = inputs.graph_topic(topic)
             if topic in inputs.image_topics:
+                if not started and stamp_to_ns(msg.header.stamp) < start_ns:
+                    continue  # before the test's reference pair
+                started = True
                 side = "left" if topic == inputs.left else "right"
                 if side == "left":
                     if max_pairs is not None and lefts >= max_pairs:

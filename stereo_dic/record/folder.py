@@ -175,6 +175,18 @@ def folder_digest(folder: str | Path | None) -> str | None:
     return h.hexdigest()
 
 
+def live_reference(bag: str | Path) -> int | None:
+    """The stamp of the reference pair of the live test whose input bag ``bag`` is
+    (``TEST_DIR/input``), else None: ``process`` of a test's input starts there, so it
+    measures from the reference the live graph measured from."""
+    path = Path(bag)
+    if path.name != INPUT:
+        return None
+    summary = read_json(path.parent / SUMMARY) or {}
+    stamp = summary.get("reference_stamp")
+    return int(stamp) if summary.get("live") and isinstance(stamp, int) else None
+
+
 CALIBRATION_COPY = "calibration"  # OUT/<this>: the calibration a run used, as files
 
 
