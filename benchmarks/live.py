@@ -11,10 +11,14 @@ stamps are more than ``--warmup`` seconds after the reference pair (the set-up o
 reference - grid, stereo match, catch-up - is reported separately). CPU and peak RSS are read
 from /proc for every node process.
 
-    .venv/bin/python benchmarks/live.py [--quick] [--seconds S]
+    .venv/bin/python benchmarks/live.py [--quick] [--seconds S] [--recorded]
 
-``--quick``: only 1224 x 1024 with about 2,000 points per camera. Prints a table and writes
-benchmarks/results/live.json.
+``--quick``: only 1224 x 1024 with about 2,000 points per camera. ``--recorded``: the 5 Hz
+cases twice, as they are and recorded (``stereo-dic run --out TEST_DIR``): the recorded column
+adds the images recorded of those the recorder received, and the MB/s it wrote
+(``summary.json`` ``recording``), so the cost of recording is the difference of the two rows.
+Prints a table and writes benchmarks/results/live.json (``--recorded``: its ``recorded``
+entry, the other cases kept).
 """
 from __future__ import annotations
 
@@ -80,7 +84,7 @@ def peak_rss_mb(pid: int) -> float:
 
 
 def run_case(size: tuple[int, int], points: int, rate_hz: float, seconds: float,
-             warmup_s: float, work: Path) -> dict:
+             warmup_s: float, work: Path, *, record: bool = False) -> dict:
     from live_harness import LiveRun
 
     from stereo_dic.synthetic.plate_stream import ping_pong, rigid_motions, write_plate_bag
@@ -96,8 +100,12 @@ def run_case(size: tuple[int, int], points: int, rate_hz: float, seconds: float,
     params.write_text(f"/**:\n  ros__parameters:\n    tracker.step: {step}\n")
     rate = rate_hz / BAG_RATE_HZ
     load_before = os.getloadavg()
-    with LiveRun(bag, work / "live.log", dict(os.environ), rate=rate, params=params,
-                 play_args=("--loop",)) as run:
+    live = LiveRun(bag, work / "live.log", dict(os.environ), rate=rate, params=params,
+                   play_args=("--loop",))
+    test_dir = work / f"test_{width}x{height}_{time.monotonic_ns()}"
+    if record:
+        live.run_cmd += ["--out", str(test_dir)]
+    with live as run:
         run.play()
         cpu0: dict[str, float] = {}
         t_steady = None
@@ -142,7 +150,24 @@ def run_case(size: tuple[int, int], points: int, rate_hz: float, seconds: float,
                     if k.startswith("dropped_") and k != "dropped_frames"},
         "cpu_percent": {n: 100 * (cpu[n] - cpu0.get(n, cpu[n])) / seconds for n in cpu},
         "peak_rss_mb": rss, "load_average_before": load_before,
+        **({"recorded": recorded(test_dir)} if record else {}),
     }
+
+
+def recorded(test_dir: Path) -> dict:
+    """What the recorder says it wrote (summary.json ``recording``), and the folder's size."""
+    summary = json.loads((test_dir / "summary.json").read_text())
+    rec = summary["recording"]
+    images = [t for t in rec["received"] if t.endswith("image_raw")]
+    size = sum(f.stat().st_size for f in test_dir.rglob("*") if f.is_file())
+    return {"status": summary["status"],
+            "images_received": sum(rec["received"][t] for t in images),
+            "images_recorded": sum(rec["recorded"].get(t, 0) for t in images),
+            "messages_not_recorded": sum(rec["not_recorded"].values()),
+            "not_recorded_causes": rec["not_recorded_causes"],
+            "mb_written": rec["bytes_written"] / 1e6,
+            "mb_per_s": rec["bytes_written"] / 1e6 / summary["seconds"],
+            "folder_mb": size / 1e6, "error": rec["error"]}
 
 
 def table(results: list[dict]) -> str:
@@ -164,6 +189,24 @@ def table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def recorded_table(results: list[dict]) -> str:
+    lines = ["| image | camera Hz | recorded | delivered pairs/s | steady delivered | "
+             "latency median / p95 (ms) | images recorded / received | MB/s written |",
+             "|" + "---|" * 8]
+    for r in results:
+        if "error" in r:
+            lines.append(f"| {r.get('image', '?')} | error: {r['error']} |")
+            continue
+        lat, rec = r["latency_ms"], r.get("recorded")
+        lines.append(
+            f"| {r['image']} | {r['rate_hz']:g} | {'yes' if rec else 'no'} | "
+            f"{r['delivered_pairs_per_s']:.1f} | {r['steady_delivered']}/{r['steady_pairs']} | "
+            f"{lat['median']:.0f} / {lat['p95']:.0f} | "
+            + (f"{rec['images_recorded']}/{rec['images_received']} | {rec['mb_per_s']:.1f} |"
+               if rec else "- | - |"))
+    return "\n".join(lines)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="only 1224 x 1024, 2,000 points")
@@ -171,7 +214,11 @@ def main() -> int:
     ap.add_argument("--warmup", type=float, default=12.0,
                     help="seconds of stream after the reference pair left out of the figures "
                     "(its set-up and the catching up)")
+    ap.add_argument("--recorded", action="store_true",
+                    help="the 5 Hz cases unrecorded and recorded (stereo-dic run --out)")
     a = ap.parse_args()
+    if a.recorded:
+        return main_recorded(a)
     cases = CASES[:2] if a.quick else CASES
     results = []
     with tempfile.TemporaryDirectory(prefix="stereo_dic_live_") as tmp:
@@ -184,6 +231,22 @@ def main() -> int:
     RESULTS.write_text(json.dumps({"command": "benchmarks/live.py" + (" --quick" if a.quick
                                                                        else ""),
                                    "cases": results}, indent=1))
+    print(f"wrote {RESULTS}")
+    return 0
+
+
+def main_recorded(a) -> int:
+    results = []
+    with tempfile.TemporaryDirectory(prefix="stereo_dic_live_") as tmp:
+        for size, points, rate in [c for c in CASES if c[2] == 5.0]:
+            for record in (False, True):
+                r = run_case(size, points, rate, a.seconds, a.warmup, Path(tmp), record=record)
+                results.append(r)
+                print(recorded_table([r]).splitlines()[-1], flush=True)
+    print(recorded_table(results))
+    doc = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    doc["recorded"] = {"command": "benchmarks/live.py --recorded", "cases": results}
+    RESULTS.write_text(json.dumps(doc, indent=1))
     print(f"wrote {RESULTS}")
     return 0
 
