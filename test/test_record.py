@@ -106,6 +106,14 @@ def test_a_writer_is_alive_while_its_process_runs_and_its_heartbeat_is_fresh():
     assert not writer_alive({**heartbeat(), "heartbeat": time.time() - 3600})  # pid reused?
     assert writer_alive({**heartbeat(), "host": "another-host", "pid": gone.pid})
     assert not writer_alive({})
+    # killed with its parent alive but not reaping it (a graph killed as a whole): a zombie
+    zombie = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    zombie.kill()
+    time.sleep(0.5)
+    try:
+        assert not writer_alive({**heartbeat(), "pid": zombie.pid})
+    finally:
+        zombie.wait()
 
 
 def test_header_stamps_are_read_from_cdr_without_deserialising():

@@ -68,8 +68,18 @@ def writer_alive(summary: Mapping[str, Any], *, now: float | None = None) -> boo
     except ProcessLookupError:
         return False
     except PermissionError:
-        return True  # it exists, owned by someone else
-    return True
+        pass  # it exists, owned by someone else
+    return not _zombie(pid)
+
+
+def _zombie(pid: int) -> bool:
+    """A killed process whose parent died too stays a zombie until someone reaps it: it
+    answers ``kill(pid, 0)`` but runs no more (Linux ``/proc``; elsewhere: not known)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[-1].split()[:1] == ["Z"]
 
 
 def write_summary(path: str | Path, summary: Mapping[str, Any]) -> None:
