@@ -64,7 +64,7 @@ while True:  # writes on until killed
 def run(width: int, height: int, storage: str, compress: bool, images: int, work: Path) -> dict:
     from stereo_dic.errors import BagError
     from stereo_dic.ros.bag import read_raw
-    path = work / f"{storage}_{compress}_{width}"
+    path = work / f"{storage}-{int(compress)}-{width}"
     proc = subprocess.Popen([sys.executable, "-c", CHILD.format(
         repo=str(REPO), width=width, height=height, images=images, path=str(path),
         storage=storage, compress=compress)], stdout=subprocess.PIPE, text=True)
