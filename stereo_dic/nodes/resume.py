@@ -6,6 +6,7 @@ takes up (``stereo_dic.core.state``).
 """
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -85,6 +86,14 @@ def save_tracker_reference(node, session):
         params=reference_params(node))
 
 
+#: a live tracker records its progress at most this often (s): the warm start as JSON costs
+#: 40-80 ms at 7,500 points on this 2-core machine, too much for every frame; a resumed
+#: tracker starts from a guess up to this old (progress is a hint, core/state.py). On the
+#: offline bus every frame, so that a resumed ``process``-like run is deterministic.
+PROGRESS_PERIOD_S = 1.0
+_progress_saved: dict[tuple[int, int], float] = {}  # (node, session) -> monotonic time
+
+
 def save_tracker_progress(node, session) -> None:
     """Tracker: record the frame just published and the tracker's warm start. The state folder
     keeps the original reference only, so after a reference update (``reference_update``) the
@@ -94,6 +103,11 @@ def save_tracker_progress(node, session) -> None:
     folder = state_dir_of(node)
     if folder is None or session.saved is None:
         return
+    if node.bus is None:  # live (see PROGRESS_PERIOD_S)
+        key, now = (id(node), id(session)), time.monotonic()
+        if now - _progress_saved.get(key, -PROGRESS_PERIOD_S) < PROGRESS_PERIOD_S:
+            return
+        _progress_saved[key] = now  # an entry per reference a node takes: a few per test
     now = session.tracker.state()
     st.save_progress(folder, session.saved, stamp_ns=session.last_ns,
                      frames_done=session.frames,
