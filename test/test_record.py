@@ -257,3 +257,16 @@ def test_a_killed_recorder_leaves_an_interrupted_test_that_is_read_as_such(tmp_p
     assert status.state == "interrupted" and not status.accepted and status.marked
     assert "INTERRUPTED" in status.note() and status.pairs_held == 4
     assert len(list(read_messages(root / layout.INPUT, [f"{NS}/right/image_raw"]))) == 4
+
+
+def test_run_refuses_a_test_folder_that_holds_something_unless_continued(tmp_path, capfd):
+    from bad_input_helpers import one_error_line, run_cli
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "summary.json").write_text("{}")
+    line = one_error_line(run_cli(capfd, "run", "--out", tmp_path / "old"), "run")
+    assert "not empty" in line and "--continue" in line
+    line = one_error_line(run_cli(capfd, "run", "--continue"), "run")
+    assert "--out" in line
+    (tmp_path / "file").write_text("")
+    assert "is a file" in one_error_line(run_cli(capfd, "run", "--out", tmp_path / "file"),
+                                         "run")

@@ -290,6 +290,9 @@ class LiveRecord:
 
     def _result(self, item: _Item) -> None:
         self.results.record_raw(item.topic, item.msgtype, item.raw, item.stamp_ns)
+        if not self.stereo and self.reference_ns is None and \
+                item.topic == self.results.frame_topic:
+            self.reference_ns = item.stamp_ns  # 2D: the tracker's first image is its reference
         if item.topic == self._reference_topic:
             # as process keeps the first left image: a report needs no input bag
             if self.reference_ns is None:
