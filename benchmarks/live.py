@@ -14,9 +14,10 @@ from /proc for every node process.
     .venv/bin/python benchmarks/live.py [--quick] [--seconds S] [--recorded]
 
 ``--quick``: only 1224 x 1024 with about 2,000 points per camera. ``--recorded``: the 5 Hz
-cases twice, as they are and recorded (``stereo-dic run --out TEST_DIR``): the recorded column
-adds the images recorded of those the recorder received, and the MB/s it wrote
-(``summary.json`` ``recording``), so the cost of recording is the difference of the two rows.
+cases (``--quick``: 1224 x 1024 only) twice, as they are and recorded (``stereo-dic run --out
+TEST_DIR``): the recorded column adds the images recorded of those the recorder received,
+and the MB/s it wrote (``summary.json`` ``recording``), so the cost of recording is the
+difference of the two rows.
 Prints a table and writes benchmarks/results/live.json (``--recorded``: its ``recorded``
 entry, the other cases kept).
 """
@@ -238,14 +239,16 @@ def main() -> int:
 def main_recorded(a) -> int:
     results = []
     with tempfile.TemporaryDirectory(prefix="stereo_dic_live_") as tmp:
-        for size, points, rate in [c for c in CASES if c[2] == 5.0]:
+        cases = [c for c in CASES if c[2] == 5.0]
+        for size, points, rate in cases[:1] if a.quick else cases:
             for record in (False, True):
                 r = run_case(size, points, rate, a.seconds, a.warmup, Path(tmp), record=record)
                 results.append(r)
                 print(recorded_table([r]).splitlines()[-1], flush=True)
     print(recorded_table(results))
     doc = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
-    doc["recorded"] = {"command": "benchmarks/live.py --recorded", "cases": results}
+    doc["recorded"] = {"command": "benchmarks/live.py --recorded"
+                       + (" --quick" if a.quick else ""), "cases": results}
     RESULTS.write_text(json.dumps(doc, indent=1))
     print(f"wrote {RESULTS}")
     return 0
