@@ -270,3 +270,15 @@ def test_run_refuses_a_test_folder_that_holds_something_unless_continued(tmp_pat
     (tmp_path / "file").write_text("")
     assert "is a file" in one_error_line(run_cli(capfd, "run", "--out", tmp_path / "file"),
                                          "run")
+
+
+def test_a_recorder_that_cannot_open_its_folder_says_so_and_the_graph_goes_on(tmp_path):
+    from stereo_dic.nodes.offline import OfflineGraph
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / layout.JOB).write_text(json.dumps({"run_id": "another run"}))
+    spec = graph.recorder_spec(tmp_path / "taken", run_id="this run")
+    with OfflineGraph([spec]) as g:
+        health = g.node("recorder_node").health
+        assert health.internal_errors == 1 and "NOT recorded" in health.last_error
+        assert health.to_status().level == diagnostics.ERROR
+    assert not (tmp_path / "taken" / layout.INPUT).exists()

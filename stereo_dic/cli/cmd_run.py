@@ -78,6 +78,10 @@ def check_test_folder(args: argparse.Namespace) -> None:
     if out.is_dir() and any(out.iterdir()) and not args.continue_test:
         raise InputError(f"test folder {out} is not empty; go on with that test with "
                          "--continue, or choose a new --out folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create the test folder {out}: {exc.strerror}") from None
 
 
 def _sets_state_dir(doc: dict) -> bool:

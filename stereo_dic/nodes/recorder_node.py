@@ -21,7 +21,7 @@ from geometry_msgs.msg import TransformStamped
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
-from stereo_dic.errors import InputError
+from stereo_dic.errors import InputError, StereoDicError
 from stereo_dic.nodes import diagnostics
 from stereo_dic.nodes.common import (
     CAMERA_INFO_QOS,
@@ -94,7 +94,13 @@ class RecorderNode(DicNode):
         if not p["out_dir"]:
             self.health.state = "recording nothing (out_dir is empty)"
             return
-        self.record = self._open(p)
+        try:
+            self.record = self._open(p)
+        except (StereoDicError, OSError) as exc:
+            # the graph goes on measuring; that nothing is recorded is an ERROR, never silent
+            self.health.internal_error(f"the test is NOT recorded: {exc}")
+            self.get_logger().error(f"the test is NOT recorded into {p['out_dir']}: {exc}")
+            return
         self._subscribe_known(p["mode"] == "stereo")
         self._extra = {self.fq(t.strip()) for t in p["extra_topics"].split(",") if t.strip()}
         self._discover()
