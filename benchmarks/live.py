@@ -199,10 +199,11 @@ def recorded_table(results: list[dict]) -> str:
             lines.append(f"| {r.get('image', '?')} | error: {r['error']} |")
             continue
         lat, rec = r["latency_ms"], r.get("recorded")
+        lat_text = f"{lat['median']:.0f} / {lat['p95']:.0f}" if lat else "-"
         lines.append(
             f"| {r['image']} | {r['rate_hz']:g} | {'yes' if rec else 'no'} | "
             f"{r['delivered_pairs_per_s']:.1f} | {r['steady_delivered']}/{r['steady_pairs']} | "
-            f"{lat['median']:.0f} / {lat['p95']:.0f} | "
+            f"{lat_text} | "
             + (f"{rec['images_recorded']}/{rec['images_received']} | {rec['mb_per_s']:.1f} |"
                if rec else "- | - |"))
     return "\n".join(lines)
