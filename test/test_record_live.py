@@ -23,6 +23,7 @@ from nodes_helpers import outputs_by_stamp
 from stereo_dic.cli.main import main as cli
 from stereo_dic.record import folder as layout
 from stereo_dic.report.run_status import read_run_status
+from stereo_dic.ros.bag import bag_topics
 from stereo_dic.synthetic.plate_stream import ping_pong, rigid_motions, write_plate_bag
 
 pytestmark = pytest.mark.ros
@@ -43,9 +44,35 @@ def recorded_run(bag, tmp_path, env) -> LiveRun:
     (each camera's tracker, the stereo node and the recorder), watched from outside."""
     run = LiveRun(bag, tmp_path / "live.log", env, rate=1.0,
                   play_args=("--wait-subscribers", "3", "--wait-timeout", "120"))
-    run.run_cmd += ["--out", str(tmp_path / "test")]
+    run.run_cmd += ["--out", str(tmp_path / "test"), "--record-topics", "load"]
     run.points = f"{run.namespace}/dic/points"
     return run
+
+
+class OtherPublishers:
+    """What other nodes of a rig publish beside the graph: a load cell (an input named by
+    ``--record-topics``), a gauge under ``dic/gauges`` and the latched ``dic/reference_id``;
+    the recorder finds them by discovery, whatever their type."""
+
+    def __init__(self, run: LiveRun) -> None:
+        from geometry_msgs.msg import WrenchStamped
+        from std_msgs.msg import String
+
+        from stereo_dic.ros import qos
+        node, ns = run.watcher.node, run.namespace
+        self.load = node.create_publisher(WrenchStamped, f"{ns}/load", qos.results_qos())
+        self.gauge = node.create_publisher(WrenchStamped, f"{ns}/dic/gauges/probe",
+                                           qos.results_qos())
+        self.reference_id = node.create_publisher(String, f"{ns}/dic/reference_id",
+                                                  qos.latched_qos())
+        self.reference_id.publish(String(data="test-reference-1"))
+        self.node, self.msg = node, WrenchStamped()
+
+    def publish(self) -> None:
+        self.msg.header.stamp = self.node.get_clock().now().to_msg()
+        self.msg.wrench.force.z = -1200.0
+        self.load.publish(self.msg)
+        self.gauge.publish(self.msg)
 
 
 def spin_until(run: LiveRun, done, timeout: float) -> None:
@@ -62,8 +89,13 @@ def test_a_recorded_live_test_is_reported_exported_and_reprocessed_to_the_same_v
         bag, tmp_path, ros_env, capfd):
     test_dir = tmp_path / "test"
     with recorded_run(bag, tmp_path, _env(ros_env)) as run:
+        others = OtherPublishers(run)
         run.play()
-        spin_until(run, lambda: run.player.poll() is not None, PAIRS / RATE_HZ + 120)
+
+        def played() -> bool:
+            others.publish()
+            return run.player.poll() is not None
+        spin_until(run, played, PAIRS / RATE_HZ + 120)
         spin_until(run, lambda: len(run.watcher.got.points) >= PAIRS, 8.0)
         running = read_run_status(test_dir, namespace=run.namespace)
         assert running.state == "running" and running.accepted, run.log()[-3000:]
@@ -76,6 +108,11 @@ def test_a_recorded_live_test_is_reported_exported_and_reprocessed_to_the_same_v
     assert summary["recording"]["not_recorded"] == {}
     recorded = outputs_by_stamp(test_dir / layout.RESULTS, [run.points])[run.points]
     assert sorted(recorded) == sorted(live)  # the recorder missed nothing the graph published
+    ns = run.namespace
+    assert bag_topics(test_dir / layout.INPUT)[f"{ns}/load"][1] >= 5
+    results = bag_topics(test_dir / layout.RESULTS)
+    assert results[f"{ns}/dic/gauges/probe"][1] >= 5
+    assert results[f"{ns}/dic/reference_id"] == ("std_msgs/msg/String", 1)
     # how many pairs the graph keeps up with is test_live's business (and the machine's load:
     # a slow reference match drops the pairs that came meanwhile); here enough to compare
     assert len(live) >= 10, f"{len(live)} of {PAIRS} pairs\n{log[-3000:]}"
