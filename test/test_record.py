@@ -201,6 +201,8 @@ def test_a_live_test_folder_reads_as_a_process_folder(tmp_path):
     results = bag_topics(root / layout.RESULTS)
     assert results[f"{NS}/dic/points"][1] == 4 and results[f"{NS}/left/image_raw"][1] == 1
     assert layout.live_reference(root / layout.INPUT) == T0 + DT
+    assert layout.live_input(root) == root / layout.INPUT
+    assert layout.live_input(root / layout.INPUT) == root / layout.INPUT
     assert read_run_status(root).state == "partial"
 
 

@@ -73,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from stereo_dic.errors import InputError
     from stereo_dic.nodes.offline import process_bag
-    from stereo_dic.record.folder import check_output_dir, live_reference
+    from stereo_dic.record.folder import check_output_dir, live_input, live_reference
     from stereo_dic.record.ledger import describe_drops
 
     if args.tiles < 1:
@@ -82,7 +82,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--scale must be positive (metres per pixel)")
     out = Path(args.out)
     check_output_dir(out, resume=args.resume)  # before an image folder is converted into it
-    bag, source = _input_bag(Path(args.bag), out, rate=args.rate, namespace=args.namespace)
+    bag, source = _input_bag(live_input(Path(args.bag)), out, rate=args.rate,
+                             namespace=args.namespace)
     start_ns = args.from_stamp if args.from_stamp is not None else live_reference(bag)
     if args.from_stamp is None and start_ns is not None:
         print(f"the input of a live test: starting at its reference pair {start_ns} "

@@ -175,6 +175,14 @@ def folder_digest(folder: str | Path | None) -> str | None:
     return h.hexdigest()
 
 
+def live_input(path: Path) -> Path:
+    """``TEST_DIR/input`` for a live test folder ``TEST_DIR`` (job.json ``kind: live``), else
+    ``path``: ``process TEST_DIR`` re-processes the test's recorded input."""
+    job = read_json(path / JOB) if path.is_dir() else None
+    return path / INPUT if (job or {}).get("kind") == "live" and (path / INPUT).is_dir() \
+        else path
+
+
 def live_reference(bag: str | Path) -> int | None:
     """The stamp of the reference pair of the live test whose input bag ``bag`` is
     (``TEST_DIR/input``), else None: ``process`` of a test's input starts there, so it
