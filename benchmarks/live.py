@@ -106,6 +106,7 @@ def run_case(size: tuple[int, int], points: int, rate_hz: float, seconds: float,
     test_dir = work / f"test_{width}x{height}_{time.monotonic_ns()}"
     if record:
         live.run_cmd += ["--out", str(test_dir)]
+    t_start = time.monotonic()
     with live as run:
         run.play()
         cpu0: dict[str, float] = {}
@@ -150,6 +151,9 @@ def run_case(size: tuple[int, int], points: int, rate_hz: float, seconds: float,
         "dropped": {k[len("dropped_"):]: int(v) for k, v in stereo.items()
                     if k.startswith("dropped_") and k != "dropped_frames"},
         "cpu_percent": {n: 100 * (cpu[n] - cpu0.get(n, cpu[n])) / seconds for n in cpu},
+        # from the graph's start to the end of the stream, set-up included (``--recorded``:
+        # the recorder's share whether or not the graph reached its steady state)
+        "cpu_percent_whole_run": {n: 100 * cpu[n] / (t_end - t_start) for n in cpu},
         "peak_rss_mb": rss, "load_average_before": load_before,
         **({"recorded": recorded(test_dir)} if record else {}),
     }
@@ -192,20 +196,23 @@ def table(results: list[dict]) -> str:
 
 def recorded_table(results: list[dict]) -> str:
     lines = ["| image | camera Hz | recorded | delivered pairs/s | steady delivered | "
-             "latency median / p95 (ms) | images recorded / received | MB/s written |",
-             "|" + "---|" * 8]
+             "latency median / p95 (ms) | images recorded / received | MB/s written | "
+             "CPU % of the graph's nodes / of the recorder |",
+             "|" + "---|" * 9]
     for r in results:
         if "error" in r:
             lines.append(f"| {r.get('image', '?')} | error: {r['error']} |")
             continue
-        lat, rec = r["latency_ms"], r.get("recorded")
+        lat, rec, cpu = r["latency_ms"], r.get("recorded"), r["cpu_percent_whole_run"]
         lat_text = f"{lat['median']:.0f} / {lat['p95']:.0f}" if lat else "-"
         lines.append(
             f"| {r['image']} | {r['rate_hz']:g} | {'yes' if rec else 'no'} | "
             f"{r['delivered_pairs_per_s']:.1f} | {r['steady_delivered']}/{r['steady_pairs']} | "
             f"{lat_text} | "
-            + (f"{rec['images_recorded']}/{rec['images_received']} | {rec['mb_per_s']:.1f} |"
-               if rec else "- | - |"))
+            + (f"{rec['images_recorded']}/{rec['images_received']} | {rec['mb_per_s']:.1f} | "
+               if rec else "- | - | ")
+            + f"{sum(v for k, v in cpu.items() if k != 'recorder_node'):.0f} / "
+            f"{cpu.get('recorder_node', 0.0):.0f} |")
     return "\n".join(lines)
 
 
