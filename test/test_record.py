@@ -206,6 +206,20 @@ def test_a_live_test_folder_reads_as_a_process_folder(tmp_path):
     assert read_run_status(root).state == "partial"
 
 
+def test_a_result_the_recorder_cannot_read_is_recorded_and_counted(tmp_path):
+    record = LiveRecord(tmp_path / "odd", {}, namespace=NS).open()
+    _stream(record, 2)
+    odd = _points(T0, 1e-6)  # a strain cloud without the strain fields
+    _offer(record, "results", "dic/strain", odd, T0)
+    _stream(record, 3)
+    record.close()
+    summary = json.loads((tmp_path / "odd" / layout.SUMMARY).read_text())
+    assert summary["recording"]["results_not_understood"] == 1
+    assert "e1" in summary["recording"]["last_not_understood"]
+    assert summary["recording"]["error"] == ""
+    assert bag_topics(tmp_path / "odd" / layout.RESULTS)[f"{NS}/dic/strain"][1] == 1
+
+
 def test_what_the_disk_cannot_take_is_counted_never_waited_for(tmp_path):
     record = LiveRecord(tmp_path / "slow", {}, namespace=NS, queue_bytes=1).open()
     assert not _offer(record, "input", "left/image_raw", _image(T0), T0)

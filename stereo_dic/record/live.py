@@ -369,7 +369,9 @@ class LiveRecord:
             return {"received": dict(self.received), "recorded": dict(self.recorded),
                     "not_recorded": dict(self.not_recorded),
                     "not_recorded_causes": dict(self.not_recorded_causes),
-                    "bytes_written": self.bytes_written, "error": self.error}
+                    "bytes_written": self.bytes_written, "error": self.error,
+                    "results_not_understood": self.results.unreadable,
+                    "last_not_understood": self.results.last_unreadable}
 
     def _write_summary(self, status: str) -> None:
         try:

@@ -225,6 +225,8 @@ class ResultsRecorder:
         self.planar: dict | None = None  # its check of reconstruction: planar
         self.references: list[str] = []  # reference ids seen, in order (live)
         self.nodes: dict[str, dict[str, str]] = {}  # node status name -> its last counters
+        self.unreadable = 0  # live: results written but not understood (``record_raw``)
+        self.last_unreadable = ""
 
     def __call__(self, topic: str, msg: Any) -> None:
         if topic.endswith(topics.track_request("")):
@@ -241,8 +243,14 @@ class ResultsRecorder:
         if self.writer is not None:
             self.writer.write_raw(topic, msgtype, raw, stamp_ns)
         if topic in (self.frame_topic, self.strain_topic, topics.DIAGNOSTICS):
+            from stereo_dic.errors import StereoDicError
             from stereo_dic.ros.bag import raw_to_message
-            self._observe(topic, stamp_ns, raw_to_message(raw, msgtype))
+            try:
+                self._observe(topic, stamp_ns, raw_to_message(raw, msgtype))
+            except (StereoDicError, ValueError) as exc:
+                # recorded as it came; only its line in summary.json is missing
+                self.unreadable += 1
+                self.last_unreadable = f"{topic}: {exc}"
 
     def _observe(self, topic: str, stamp: int, msg: Any) -> None:
         if topic == self.frame_topic:
