@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import sqlite3
 import subprocess
 import sys
 import time
@@ -198,6 +199,8 @@ def test_a_live_test_folder_reads_as_a_process_folder(tmp_path):
     stamps = [stamp_to_ns(m.header.stamp) for _, _, m in
               read_messages(root / layout.INPUT, [f"{NS}/left/image_raw"])]
     assert stamps == [T0 + k * DT for k in range(5)]
+    db = next((root / layout.INPUT).glob("*.db3"))
+    assert sqlite3.connect(db).execute("PRAGMA page_size").fetchone()[0] == 65536
     results = bag_topics(root / layout.RESULTS)
     assert results[f"{NS}/dic/points"][1] == 4 and results[f"{NS}/left/image_raw"][1] == 1
     assert layout.live_reference(root / layout.INPUT) == T0 + DT

@@ -42,7 +42,9 @@ from stereo_dic.record.summary import (
 from stereo_dic.ros import topics
 
 COMMIT_S = 0.5  # at most this much of a killed recording is lost
-INPUT_BAG_OPTIONS = dict(storage="sqlite3", crash_safe=True, commit_each=False)
+# 64 KB pages: half the CPU of writing camera images (ros.bag.BagWriter, docs/record.md)
+INPUT_BAG_OPTIONS = dict(storage="sqlite3", crash_safe=True, commit_each=False,
+                         page_size=65536)
 #: ``stats()['not_recorded_causes']`` keys
 NOT_RECORDED = {"queue_full": "the writer was behind by more than queue_mb (a slow disk)",
                 "write_error": "the disk refused the write (full?)",

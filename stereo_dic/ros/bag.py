@@ -84,12 +84,15 @@ class BagWriter:
     """Writes rclpy messages to a new rosbag2 directory; use as a context manager.
 
     ``latched_suffixes``: topics ending in one of these are recorded with the transient-local
-    QoS, so ``ros2 bag play`` republishes them latched (camera_info).
+    QoS, so ``ros2 bag play`` republishes them latched (camera_info). ``page_size`` (sqlite3):
+    bytes per database page; 65536 halves the CPU of writing megabyte images (fewer overflow
+    pages per message: 0.9 instead of 1.7-2.3 ms per 1.25 MB image, docs/record.md).
     """
 
     def __init__(self, path: str | Path, *, storage: Literal["mcap", "sqlite3"] = "mcap",
                  compress: bool = False, crash_safe: bool = True, commit_each: bool = True,
-                 latched_suffixes: tuple[str, ...] = ("camera_info",)) -> None:
+                 latched_suffixes: tuple[str, ...] = ("camera_info",),
+                 page_size: int | None = None) -> None:
         if storage not in _STORAGES:
             raise BagError(f"unknown bag storage {storage!r}; use 'mcap' or 'sqlite3'")
         self.path = Path(path)
@@ -99,6 +102,7 @@ class BagWriter:
         self.crash_safe = crash_safe
         self.commit_each = commit_each
         self.latched_suffixes = latched_suffixes
+        self.page_size = page_size
         self._writer = Writer(self.path, version=Writer.VERSION_LATEST,
                               storage_plugin=_STORAGES[storage])
         if compress:
@@ -121,6 +125,10 @@ class BagWriter:
             # ~1 ms instead of ~18 ms per message. A killed process still leaves every
             # committed message readable; only an OS crash or power cut could lose the tail.
             conn.execute("PRAGMA synchronous=OFF")
+        if self.page_size and conn is not None:
+            # takes effect on the still empty database with a VACUUM (instant now)
+            conn.execute(f"PRAGMA page_size={int(self.page_size)}")
+            conn.execute("VACUUM")
         return self
 
     def __enter__(self) -> BagWriter:
