@@ -1,7 +1,8 @@
 """Which rosbag2 storage a live test records into: write speed, CPU, and what a kill leaves.
 
-For each storage (sqlite3 committed every 0.5 s as ``record.live`` does; MCAP as rosbags
-writes it, uncompressed and zstd-chunked) and each image size, a child process writes
+For each storage (sqlite3 committed every 0.5 s as ``record.live`` does, with sqlite's
+default 4 KB pages and with the 64 KB pages of the live input bag; MCAP as rosbags writes it,
+uncompressed and zstd-chunked) and each image size, a child process writes
 ``--images`` mono8 images of a speckle pattern through ``ros.bag.BagWriter`` as fast as it can
 (MB/s of images and CPU seconds per GB), then writes on and is SIGKILLed; the parent then
 reads the killed bag back: how many images are readable.
@@ -26,7 +27,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 RESULTS = REPO / "benchmarks" / "results" / "record_storage.json"
 SIZES = [(1224, 1024), (2448, 2048)]
-STORAGES = [("sqlite3", False), ("mcap", False), ("mcap", True)]
+STORAGES = [("sqlite3", False, None), ("sqlite3", False, 65536), ("mcap", False, None),
+            ("mcap", True, None)]
 
 CHILD = """
 import os, sys, time
@@ -40,7 +42,7 @@ rng = np.random.default_rng(0)
 raws = [serialize_message(array_to_image(rng.integers(0, 255, (h, w), np.uint8), "mono8",
                                          stamp_ns=k)) for k in range(4)]
 bag = BagWriter({path!r}, storage={storage!r}, compress={compress!r}, crash_safe=True,
-                commit_each=False).open()
+                commit_each=False, page_size={page_size!r}).open()
 t0, c0, last = time.perf_counter(), time.process_time(), time.perf_counter()
 for k in range(n):
     bag.write_raw("/stereo/left/image_raw", "sensor_msgs/msg/Image", raws[k % 4], k)
@@ -61,13 +63,15 @@ while True:  # writes on until killed
 """
 
 
-def run(width: int, height: int, storage: str, compress: bool, images: int, work: Path) -> dict:
+def run(width: int, height: int, storage: str, compress: bool, page_size: int | None,
+        images: int, work: Path) -> dict:
     from stereo_dic.errors import BagError
     from stereo_dic.ros.bag import read_raw
-    path = work / f"{storage}-{int(compress)}-{width}"
+    path = work / f"{storage}-{int(compress)}-{page_size}-{width}"
     proc = subprocess.Popen([sys.executable, "-c", CHILD.format(
         repo=str(REPO), width=width, height=height, images=images, path=str(path),
-        storage=storage, compress=compress)], stdout=subprocess.PIPE, text=True)
+        storage=storage, compress=compress, page_size=page_size)], stdout=subprocess.PIPE,
+        text=True)
     mb_s, cpu = (float(v) for v in proc.stdout.readline().split())
     written = int(proc.stdout.readline().split()[1])
     time.sleep(0.6)  # one more commit period
@@ -79,7 +83,9 @@ def run(width: int, height: int, storage: str, compress: bool, images: int, work
     except BagError as exc:
         readable, error = 0, str(exc)[:120]
     mb = width * height * images / 1e6
-    return {"image": f"{width}x{height}", "storage": storage + (" zstd" if compress else ""),
+    name = storage + (" zstd" if compress else "") + (f" {page_size // 1024} KB pages"
+                                                       if page_size else "")
+    return {"image": f"{width}x{height}", "storage": name,
             "mb_per_s": mb_s, "cpu_s_per_gb": cpu / mb * 1e3,
             "written_before_kill": written, "readable_after_kill": readable,
             "read_error": error}
@@ -92,8 +98,9 @@ def main() -> int:
     results = []
     with tempfile.TemporaryDirectory(prefix="stereo_dic_storage_", dir=REPO) as tmp:
         for width, height in SIZES:
-            for storage, compress in STORAGES:
-                results.append(run(width, height, storage, compress, a.images, Path(tmp)))
+            for storage, compress, page_size in STORAGES:
+                results.append(run(width, height, storage, compress, page_size, a.images,
+                                   Path(tmp)))
                 r = results[-1]
                 print(f"| {r['image']} | {r['storage']} | {r['mb_per_s']:.0f} | "
                       f"{r['cpu_s_per_gb']:.1f} | {r['readable_after_kill']}/"
