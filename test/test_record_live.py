@@ -114,8 +114,9 @@ def test_a_recorded_live_test_is_reported_exported_and_reprocessed_to_the_same_v
     assert results[f"{ns}/dic/gauges/probe"][1] >= 5
     assert results[f"{ns}/dic/reference_id"] == ("std_msgs/msg/String", 1)
     # how many pairs the graph keeps up with is test_live's business (and the machine's load:
-    # a slow reference match drops the pairs that came meanwhile); here enough to compare
-    assert len(live) >= 10, f"{len(live)} of {PAIRS} pairs\n{log[-3000:]}"
+    # a slow reference match drops the pairs that came meanwhile: 5 of 40 at load 8); here
+    # enough to compare
+    assert len(live) >= 3, f"{len(live)} of {PAIRS} pairs\n{log[-3000:]}"
     assert summary["frames_processed"] == len(live)
     assert sum(summary["dropped_pairs"].values()) == PAIRS - len(live)
     assert summary["dropped_pairs"].get("before_reference", 0) == \
