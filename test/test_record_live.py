@@ -1,7 +1,7 @@
 """A live test as a durable record, as a user runs it: `stereo-dic run --processes --out
-TEST_DIR`, `stereo-dic play --wait-subscribers 3` of a 40-pair 1024x768 bag at 5 Hz, every
-parameter and QoS at its default; an independent subscriber records dic/points
-(live_harness.LiveRun).
+TEST_DIR` (and, slow, composed in one process), `stereo-dic play --wait-subscribers 3` of a
+40-pair 1024x768 bag at 5 Hz, every parameter and QoS at its default; an independent
+subscriber records dic/points (live_harness.LiveRun).
 
 Then the test folder is used as a `process` folder: `report` and `export` take it as it is,
 and `stereo-dic process TEST_DIR/input` gives the results the live graph published, within
@@ -39,10 +39,10 @@ def bag(tmp_path_factory):
     return path
 
 
-def recorded_run(bag, tmp_path, env) -> LiveRun:
-    """`stereo-dic run --processes --out TEST_DIR` + `stereo-dic play --wait-subscribers 3`
+def recorded_run(bag, tmp_path, env, *, processes: bool = True) -> LiveRun:
+    """`stereo-dic run [--processes] --out TEST_DIR` + `stereo-dic play --wait-subscribers 3`
     (each camera's tracker, the stereo node and the recorder), watched from outside."""
-    run = LiveRun(bag, tmp_path / "live.log", env, rate=1.0,
+    run = LiveRun(bag, tmp_path / "live.log", env, rate=1.0, processes=processes,
                   play_args=("--wait-subscribers", "3", "--wait-timeout", "120"))
     run.run_cmd += ["--out", str(tmp_path / "test"), "--record-topics", "load"]
     run.points = f"{run.namespace}/dic/points"
@@ -85,10 +85,12 @@ def _env(ros_env) -> dict[str, str]:
     return {**ros_env, "ROS_DOMAIN_ID": os.environ["ROS_DOMAIN_ID"]}
 
 
+@pytest.mark.parametrize("processes", [True, pytest.param(False, marks=pytest.mark.slow)],
+                         ids=["processes", "composed"])
 def test_a_recorded_live_test_is_reported_exported_and_reprocessed_to_the_same_values(
-        bag, tmp_path, ros_env, capfd):
+        bag, tmp_path, ros_env, capfd, processes):
     test_dir = tmp_path / "test"
-    with recorded_run(bag, tmp_path, _env(ros_env)) as run:
+    with recorded_run(bag, tmp_path, _env(ros_env), processes=processes) as run:
         others = OtherPublishers(run)
         run.play()
 
