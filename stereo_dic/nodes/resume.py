@@ -87,10 +87,11 @@ def save_tracker_reference(node, session):
 
 
 #: a live tracker records its progress at most this often (s): the warm start as JSON costs
-#: 40-80 ms at 7,500 points on this 2-core machine, too much for every frame; a resumed
-#: tracker starts from a guess up to this old (progress is a hint, core/state.py). On the
-#: offline bus every frame, so that a resumed ``process``-like run is deterministic.
-PROGRESS_PERIOD_S = 1.0
+#: 40-80 ms at 7,500 points on this 2-core machine (measured under load), i.e. 4-8 % of a core
+#: per tracker once a second, too much for every frame; a resumed tracker starts from a guess
+#: up to this old (progress is a hint, core/state.py: a guess too far off is re-seeded). On
+#: the offline bus every frame, so that a resumed ``process``-like run is deterministic.
+PROGRESS_PERIOD_S = 5.0
 _progress_saved: dict[tuple[int, int], float] = {}  # (node, session) -> monotonic time
 
 
