@@ -301,3 +301,29 @@ def test_a_recorder_that_cannot_open_its_folder_says_so_and_the_graph_goes_on(tm
         assert health.internal_errors == 1 and "NOT recorded" in health.last_error
         assert health.to_status().level == diagnostics.ERROR
     assert not (tmp_path / "taken" / layout.INPUT).exists()
+
+
+def test_the_recorder_says_on_diagnostics_what_it_did_not_record(tmp_path):
+    from stereo_dic.nodes.offline import OfflineGraph
+    spec = graph.recorder_spec(tmp_path / "test", run_id="r")
+    spec = graph.NodeSpec(spec.kind, spec.name, {**spec.params, "queue_mb": 16})
+    seen = []
+    with OfflineGraph([spec]) as g:
+        g.bus.listeners.append(lambda topic, msg: seen.extend(msg.status))
+        node = g.node("recorder_node")
+
+        def recording():
+            node.publish_health()
+            return next(s for s in reversed(seen) if s.name.endswith("/recording"))
+        ok = recording()
+        assert ok.level == diagnostics.OK and ok.message == "every message recorded"
+        big = np.zeros((4200, 4200), np.uint8)  # 17.6 MB: more than the queue takes
+        assert not _offer(node.record, "input", "left/image_raw",
+                          array_to_image(big, "mono8", stamp_ns=T0), T0)
+        warn = recording()
+        values = {kv.key: kv.value for kv in warn.values}
+        assert warn.level == diagnostics.WARN and "1 of 1 messages not recorded" in warn.message
+        assert values["not_recorded_queue_full"] == "1"
+    summary = json.loads((tmp_path / "test" / layout.SUMMARY).read_text())
+    assert summary["status"] == "failed" and summary["recording"]["not_recorded_causes"] == \
+        {"queue_full": 1}
