@@ -22,6 +22,8 @@ def spin(kind: str, args: list[str] | None = None) -> None:
     """Run one node of ``kind`` (tracker, stereo, strain, calibration, recorder) until it is
     stopped."""
     use_large_image_transport()  # before rclpy starts DDS
+    if kind == "recorder":
+        lower_priority()
     rclpy.init(args=args)
     node = None
     try:
@@ -55,6 +57,16 @@ def calibration_node() -> None:
 
 def recorder_node() -> None:
     spin("recorder")
+
+
+def lower_priority(nice: int = 10) -> None:
+    """The recorder's own process gives way to the measuring nodes (docs/record.md); the
+    threads it starts inherit it."""
+    import os
+    try:
+        os.nice(nice)
+    except (AttributeError, OSError):
+        pass
 
 
 if __name__ == "__main__":

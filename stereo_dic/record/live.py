@@ -42,6 +42,9 @@ from stereo_dic.record.summary import (
 from stereo_dic.ros import topics
 
 COMMIT_S = 0.5  # at most this much of a killed recording is lost
+#: niceness of the writer thread: the disk waits (the queue absorbs it), the measurement
+#: does not (a camera image arrives when both trackers start on it; docs/record.md)
+WRITER_NICE = 10
 # 64 KB pages: half the CPU of writing camera images (ros.bag.BagWriter, docs/record.md)
 INPUT_BAG_OPTIONS = dict(storage="sqlite3", crash_safe=True, commit_each=False,
                          page_size=65536)
@@ -243,6 +246,7 @@ class LiveRecord:
 
     # ------------------------------------------------------------ writer thread
     def _run(self, opened: list, ready: threading.Event) -> None:
+        _lower_priority(WRITER_NICE)
         try:
             self._open_bags()
             opened.append(None)
@@ -381,3 +385,12 @@ class LiveRecord:
         except OSError as exc:  # a full disk: the bags' counters still say it
             self.error = self.error or f"writing summary.json: {exc}"
 
+
+def _lower_priority(nice: int) -> None:
+    """Lower the calling thread's priority (Linux: niceness is per thread); elsewhere
+    nothing."""
+    import os
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+    except (AttributeError, OSError):
+        pass
