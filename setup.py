@@ -5,7 +5,7 @@ from setuptools import find_packages, setup
 
 PACKAGE = "stereo_dic"
 NODES = ("calibration_node", "tracker_node", "stereo_node", "strain_node", "gauges_node",
-         "gauges_fast_node")
+         "gauges_fast_node", "recorder_node")
 
 setup(
     name=PACKAGE,

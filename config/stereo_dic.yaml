@@ -308,3 +308,28 @@
     # also send each successful ~/calibrate to the drivers' set_camera_info at once (default: on ~/save)
     store_on_calibrate: false
 
+/stereo/recorder_node:
+  ros__parameters:
+    # test folder the node records into (input/, results/, summary.json, job.json, calibration/); empty: record nothing [read-only: a change needs a new reference, set it at start]
+    out_dir: ''
+    # identifies one start of the graph (stereo-dic run and the launch file set it): a restarted recorder of the same run continues its folder [read-only: a change needs a new reference, set it at start]
+    run_id: ''
+    # take up a test folder that holds a recording already (its input, results and summary move to session-<n>/) [read-only: a change needs a new reference, set it at start]
+    continue_test: false
+    # which graph is recorded (one of: stereo, 2d) [read-only: a change needs a new reference, set it at start]
+    mode: stereo
+    # the calibration folder the graph uses (copied to calibration/); empty: the first camera_info of each camera [read-only: a change needs a new reference, set it at start]
+    calibration_dir: ''
+    # the params-file the graph runs with (its hash goes into job.json) [read-only: a change needs a new reference, set it at start]
+    params_file: ''
+    # tracker instances per camera (job.json) [read-only: a change needs a new reference, set it at start]
+    tiles: 1
+    # more input topics to record, comma-separated (relative to the namespace unless absolute), e.g. a load cell's [read-only: a change needs a new reference, set it at start]
+    extra_topics: ''
+    # messages waiting for the disk beyond this (MB) are not recorded (counted on /diagnostics); the graph is never slowed [read-only: a change needs a new reference, set it at start]
+    queue_mb: 512
+    # summary.json is rewritten this often while the test runs (status running, with a heartbeat) [read-only: a change needs a new reference, set it at start]
+    summary_period_s: 2.0
+    # largest stamp difference (s) of a left/right pair, as the stereo node's (for the count of unpaired images; -1: auto, half the frame period) [read-only: a change needs a new reference, set it at start]
+    sync_slop: -1.0
+

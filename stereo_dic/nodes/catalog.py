@@ -20,6 +20,7 @@ from stereo_dic.nodes import (
     calibration_node,
     gauges_fast_node,
     gauges_node,
+    recorder_node,
     stereo_node,
     strain_node,
     tracker_node,
@@ -112,6 +113,7 @@ def all_node_specs() -> dict[str, list[ParamSpec]]:
         "gauges_node": gauges_node.parameter_specs(),
         "gauges_fast_node": gauges_fast_node.parameter_specs(),
         "calibration_node": calibration_node.parameter_specs(),
+        "recorder_node": recorder_node.parameter_specs(),
     }
 
 

@@ -1,4 +1,4 @@
-"""What ``stereo-dic process`` reads from a bag, and what became of every pair it read.
+"""What ``stereo-dic process`` reads from a bag.
 
 ``inspect_bag`` chooses the job explicitly: a bag with the right camera's image topic is a
 stereo job; one without it but with a second image topic or both cameras' camera_info is an
@@ -11,20 +11,16 @@ quietly turn the job into 2D DIC in pixels); otherwise it is a 2D job. ``--left-
 as the graph's ``<camera>/image_raw/compressed``, which the nodes decode; a JPEG one is named
 in the job's line with a warning (lossy compression biases DIC).
 
-``PairLedger`` keeps the stamps of the images delivered and, after the run, tells why each
-pair that gave no result was lost: a repeated stamp, a stamp older than the one before (a
-camera clock reset), no image of the other camera, or the nodes' refusal.
+What became of each pair (``PairLedger``) is kept by ``stereo_dic.record.ledger``.
 """
 from __future__ import annotations
 
-from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from stereo_dic.errors import BagError, InputError
 from stereo_dic.ros import topics
-from stereo_dic.ros.sync import pair_stamps
 
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_TYPE = "sensor_msgs/msg/CompressedImage"
@@ -32,17 +28,6 @@ IMAGE_TYPES = (IMAGE_TYPE, COMPRESSED_TYPE)
 COMPRESSED = "/compressed"  # image_transport's topic of a camera's compressed images
 INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 MODES = ("auto", "stereo", "2d")
-
-#: summary.json's ``dropped_pairs`` keys and what each means
-DROP_CAUSES = {
-    "duplicate_stamp": "a stamp repeated an earlier image's",
-    "stamp_backwards": "a stamp older than the one before (a camera clock reset?)",
-    "no_right_frame": "no right image within the pairing window (sync_slop; auto: half the "
-                      "frame period) of the left one's stamp",
-    "no_left_frame": "no left image for a right one",
-    "not_processed": "refused or not tracked by the nodes (summary.json nodes.*.last_error)",
-}
-
 
 @dataclass(frozen=True)
 class BagInputs:
@@ -254,55 +239,3 @@ def record_camera_infos(folder: Path, infos: dict[str, Any]) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     for side, msg in infos.items():
         write_camera_yaml(folder / f"{side}.yaml", msg, side)
-
-
-# ------------------------------------------------------------------------ lost pairs
-
-class PairLedger:
-    """The stamps of the images delivered to the graph, per camera, in arrival order."""
-
-    def __init__(self, stereo: bool, slop_s: float = 0.0) -> None:
-        self.stereo = stereo
-        self.slop_s = slop_s  # the stereo node's sync_slop (negative: auto)
-        self.stamps: dict[str, list[int]] = {"left": [], "right": []}
-
-    def add(self, side: str, stamp_ns: int) -> None:
-        self.stamps[side].append(int(stamp_ns))
-
-    @property
-    def pairs(self) -> int:
-        return max(len(self.stamps["left"]), len(self.stamps["right"]))
-
-    def dropped(self, processed: set[int]) -> dict[str, int]:
-        """Cause -> number of pairs that gave no result (keys of ``DROP_CAUSES``); the counts
-        add up to ``pairs - len(processed)``."""
-        paired = {left for left, _ in pair_stamps(sorted(set(self.stamps["left"])),
-                                                   sorted(set(self.stamps["right"])),
-                                                   self.slop_s)}
-        causes: Counter[str] = Counter()
-        claimed: set[int] = set()
-        seen: set[int] = set()
-        newest: int | None = None
-        for stamp in self.stamps["left"]:
-            if stamp in processed and stamp not in claimed:
-                claimed.add(stamp)
-            elif stamp in seen:
-                causes["duplicate_stamp"] += 1
-            elif newest is not None and stamp < newest:
-                causes["stamp_backwards"] += 1
-            elif self.stereo and stamp not in paired:
-                causes["no_right_frame"] += 1
-            else:
-                causes["not_processed"] += 1
-            seen.add(stamp)
-            newest = stamp if newest is None else max(newest, stamp)
-        extra = len(self.stamps["right"]) - len(self.stamps["left"])
-        if self.stereo and extra > 0:
-            causes["no_left_frame"] += extra
-        return dict(causes)
-
-
-def describe_drops(dropped: dict[str, int]) -> str:
-    """'2 duplicate_stamp (a stamp repeated ...), 1 ...' in DROP_CAUSES order."""
-    return ", ".join(f"{dropped[k]} {k} ({text})" for k, text in DROP_CAUSES.items()
-                     if dropped.get(k))
