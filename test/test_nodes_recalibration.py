@@ -14,8 +14,7 @@ from nodes_helpers import frames_by_stamp, outputs_by_stamp, process_bag
 
 from stereo_dic.cli.main import main as cli
 from stereo_dic.core import state as st
-from stereo_dic.errors import InputError
-from stereo_dic.nodes import clouds, graph
+from stereo_dic.nodes import clouds, diagnostics, graph
 from stereo_dic.nodes.graph import NodeSpec
 from stereo_dic.nodes.offline import OfflineGraph
 from stereo_dic.ros.bag import read_messages
@@ -157,7 +156,12 @@ def test_a_resumed_stereo_node_keeps_the_self_recalibration(bag, tmp_path):
         np.testing.assert_array_equal(a["valid"], b["valid"])
         for name in ("x", "y", "z", "dx", "dy", "dz"):
             np.testing.assert_array_equal(a[name][a["valid"]], b[name][b["valid"]])
-    # a damaged corrections file is refused, never half-used
+    # a damaged corrections file is refused, never half-used: the reference is given up, as
+    # an ERROR, and a new one is taken
     (saved / st.CORRECTIONS).write_text('{"format": "stereo_dic.reference_state"')
-    with pytest.raises(InputError, match="corrupt"):
-        _Graph(frames, tmp_path / "state", resume=True)
+    third = _Graph(frames, tmp_path / "state", resume=True)
+    stereo = third.g.node("stereo_node")
+    assert stereo.reference is None
+    (status,) = stereo.standing_statuses()
+    assert status.level == diagnostics.ERROR and "corrupt" in status.message
+    third.g.close()

@@ -2,9 +2,9 @@
 
 The node objects run on the offline bus, which keeps latched messages for nodes that start
 later, as DDS does: a tracker restarted without any state of its own takes up the current
-reference, a reference pair that cannot be matched is replaced by the next pair, stamps that
-jump back start a new reference, and a tracker that cannot track a requested image answers at
-once so both cameras move on.
+reference, a reference pair that cannot be matched is replaced by the next pair, stray stamps
+are refused and a camera clock that restarts is followed (the reference is kept), and a
+tracker that cannot track a requested image answers at once so both cameras move on.
 """
 from __future__ import annotations
 
@@ -39,6 +39,7 @@ class Run:
         self.g = OfflineGraph(graph.stereo_graph(tiles=tiles))
         self.points: dict[int, object] = {}
         self.warnings: list[str] = []  # what /diagnostics said at WARN or worse
+        self.reference_ids: list[str] = []  # of the pairs' statuses
         self.g.bus.listeners.append(self._listen)
         for side in ("left", "right"):
             self.g.deliver(f"{NS}/{side}/camera_info", frames[0][1][f"{NS}/{side}/camera_info"])
@@ -48,6 +49,8 @@ class Run:
             self.points[stamp_to_ns(msg.header.stamp)] = msg
         elif topic == "/diagnostics":
             self.warnings += [s.message for s in msg.status if s.level >= b"\x01"]
+            self.reference_ids += [kv.value for s in msg.status if s.name.endswith("/pair")
+                                   for kv in s.values if kv.key == "reference_id"]
 
     def pair(self, k: int, *, shift_ns: int = 0) -> None:
         for side in ("left", "right"):
@@ -117,18 +120,86 @@ def test_a_reference_pair_that_cannot_be_matched_is_replaced_by_the_next(frames,
     assert any("could not be matched" in w for w in run.warnings), run.warnings
 
 
-def test_stamps_that_jump_back_start_a_new_reference(frames):
+def _image(frames, k: int, side: str, *, stamp_ns: int | None = None):
+    msg = frames[k][1][f"{NS}/{side}/image_raw"]
+    if stamp_ns is not None:
+        msg = copy.deepcopy(msg)
+        msg.header.stamp = ns_to_stamp(stamp_ns)
+    return msg
+
+
+def _reference_ids(run: Run) -> set[str]:
+    """The reference_id of every pair's status."""
+    return set(run.reference_ids)
+
+
+def test_stray_stamps_change_nothing_but_a_counter(frames, straight):
+    """One left image stamped 0 and one right image 10^9 s away, among the pairs: refused and
+    counted by the stereo node and the trackers; every pair as in a run without them."""
+    run = Run(frames)
+    for k in range(N):
+        if k == 3:
+            run.g.deliver(f"{NS}/left/image_raw", _image(frames, 2, "left", stamp_ns=0))
+        if k == 5:
+            far = frames[4][0] + 10**9 * 10**9
+            run.g.deliver(f"{NS}/right/image_raw", _image(frames, 4, "right", stamp_ns=far))
+        run.pair(k)
+    stereo = run.g.node("stereo_node")
+    counts = dict(stereo.health.dropped_by_cause)
+    trackers = [dict(run.g.node(n).health.dropped_by_cause)
+                for n in ("left_tracker", "right_tracker")]
+    run.close()
+    assert sorted(run.points) == [f[0] for f in frames]
+    for stamp, msg in run.points.items():
+        a, _ = clouds.read(msg, clouds.POINT_FIELDS)
+        b, _ = clouds.read(straight[stamp], clouds.POINT_FIELDS)
+        np.testing.assert_array_equal(a["dz"], b["dz"])
+    assert counts == {"left_stamp_zero": 1, "right_stamp_far": 1}, counts
+    assert trackers == [{"stamp_zero": 1}, {"stamp_far": 1}]
+    assert len(_reference_ids(run)) == 1
+
+
+def test_a_camera_clock_restart_keeps_the_reference(frames, straight):
+    """The right camera's clock restarts after pair 3: its stamps start again from 0.1 s and
+    go on. Its first images of the new clock are refused (counted) until it is clear the
+    clock goes on, then it is re-synchronised onto the left camera's stamps: the pairs form
+    again, measured from the same reference."""
+    run = Run(frames)
+    back = frames[4][0] - 100_000_000
+    for k in range(N):
+        if k < 4:
+            run.pair(k)
+            continue
+        run.g.deliver(f"{NS}/right/image_raw",
+                      _image(frames, k, "right", stamp_ns=frames[k][0] - back))
+        run.g.deliver(f"{NS}/left/image_raw", _image(frames, k, "left"))
+    stereo = run.g.node("stereo_node")
+    run.close()
+    confirmed = 4 + 2  # the third image of the new clock confirms it
+    assert sorted(run.points) == [f[0] for k, f in enumerate(frames) if k < 4 or k >= confirmed]
+    assert stereo.health.dropped_by_cause.get("right_stamp_far") == 2
+    assert any("clock restarted" in w for w in run.warnings), run.warnings
+    assert len(_reference_ids(run)) == 1
+    for k in range(confirmed, N):
+        stamp = frames[k][0]
+        assert np.abs(np.median(_dz(run.points[stamp])) - np.median(_dz(straight[stamp]))) \
+            < 1e-6
+
+
+def test_a_bag_played_again_keeps_the_reference(frames):
+    """Both cameras' stamps go back by 10 s (the bag played again): a clock event, not a new
+    test; after re-synchronising, the replayed pairs are measured from the first reference."""
     run = Run(frames)
     for k in range(4):
         run.pair(k, shift_ns=10_000_000_000)
-    for k in range(4):  # the bag played again: 10 s earlier stamps
+    for k in range(N):  # the bag played again: 10 s earlier stamps
         run.pair(k)
     run.close()
-    replayed = [f[0] for f in frames[1:4]]
-    assert all(s in run.points for s in replayed), sorted(run.points)
-    assert any("went back" in w for w in run.warnings), run.warnings
-    # measured from the new reference (the replayed pair 0), not the first pass
-    for k, stamp in zip(range(1, 4), replayed, strict=True):
+    assert len(run.points) == 4 + N - 2  # the first two replayed pairs confirm the clock
+    assert any("clock restarted" in w for w in run.warnings), run.warnings
+    assert len(_reference_ids(run)) == 1
+    replayed = sorted(run.points)[4:]
+    for k, stamp in zip(range(2, N), replayed, strict=True):
         assert np.abs(np.median(_dz(run.points[stamp])) - MOTIONS[k].translation[2]) < 2e-6
 
 

@@ -9,8 +9,7 @@ import pytest
 from nodes_scene import PlateMotion, make_stereo_bag
 
 from stereo_dic.core import state as st
-from stereo_dic.errors import InputError
-from stereo_dic.nodes import clouds, graph
+from stereo_dic.nodes import clouds, diagnostics, graph
 from stereo_dic.nodes.graph import NodeSpec
 from stereo_dic.nodes.offline import OfflineGraph
 from stereo_dic.ros.bag import read_messages
@@ -120,14 +119,27 @@ def test_resume_refuses_a_state_of_other_settings(frames, tmp_path):
     first.pair(0)
     first.close()
     other = {"left_tracker": {"tracker.subset_size": 25}}
-    with pytest.raises(InputError, match="subset_size is 25"):
-        OfflineGraph(_specs(tmp_path / "state", True, **other))
-    # a damaged state is refused, never half-used
-    png = next((tmp_path / "state" / "left_tracker").glob("ref-*/left.png"))
+    with OfflineGraph(_specs(tmp_path / "state", True, **other)) as g:  # an ERROR, no crash
+        (status,) = g.node("left_tracker").standing_statuses()
+        assert status.level == diagnostics.ERROR and "subset_size is 25" in status.message
+    # a damaged state is refused, never half-used: the test's reference is lost, said as an
+    # ERROR, and a new one is taken
+    png = next((tmp_path / "state" / "stereo_node").glob("ref-*/left.png"))
     png.write_bytes(png.read_bytes()[:100])
-    with pytest.raises(InputError, match="corrupt"):
-        OfflineGraph(_specs(tmp_path / "state", True))
-    assert st.has_reference_state(tmp_path / "state" / "left_tracker")  # kept for a look
+    with OfflineGraph(_specs(tmp_path / "state", True)) as g:
+        stereo = g.node("stereo_node")
+        assert stereo.reference is None
+        (status,) = stereo.standing_statuses()
+        assert status.level == diagnostics.ERROR and "corrupt" in status.message
+    assert st.has_reference_state(tmp_path / "state" / "stereo_node")  # kept for a look
+
+
+def test_resume_of_an_empty_state_folder_starts_a_new_test(frames, tmp_path):
+    """resume: true with nothing saved yet (the first start of a test): a fresh start."""
+    with OfflineGraph(_specs(tmp_path / "state", True)) as g:
+        assert g.node("stereo_node").reference is None
+        assert g.node("stereo_node").standing_statuses()[0].level == diagnostics.OK
+        assert not g.node("left_tracker").standing_statuses()
 
 
 def test_resume_through_a_params_file(frames, tmp_path):

@@ -189,10 +189,15 @@ class DicNode(Node):
         self.get_logger().warning(text)
 
     # ---------------------------------------------------------------- diagnostics
+    def standing_statuses(self) -> list:
+        """Statuses sent with every health message (e.g. which reference is in use)."""
+        return []
+
     def publish_health(self, extra: list | None = None, stamp=None) -> None:
         if stamp is None:
             stamp = self.get_clock().now().to_msg()
-        msg = diagnostics.array(stamp, [self.health.to_status(), *(extra or [])])
+        msg = diagnostics.array(stamp, [self.health.to_status(), *self.standing_statuses(),
+                                        *(extra or [])])
         if self.bus is not None:
             self.bus.publish(DIAGNOSTICS_TOPIC, msg, self)
         else:

@@ -343,6 +343,10 @@ def _saved_state(node):
     if not node.params.get("resume", False):
         st.clear_state(folder)
         return folder, None
+    if not st.has_reference_state(folder):
+        node.get_logger().info(f"no saved reference state in {folder} (a new test): the "
+                               "reference is taken afresh")
+        return folder, None
     return folder, st.load_reference_state(folder)
 
 

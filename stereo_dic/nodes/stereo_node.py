@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from geometry_msgs.msg import TransformStamped
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
-from std_msgs.msg import Header
+from std_msgs.msg import Header, String
 from std_srvs.srv import Trigger
 
 from stereo_dic.core.stereo.camera import (
@@ -70,13 +70,16 @@ from stereo_dic.ros.image import (
     ns_to_stamp,
     stamp_to_ns,
 )
+from stereo_dic.ros.reference_id import ERROR as REFERENCE_ERROR
+from stereo_dic.ros.reference_id import OK as REFERENCE_OK
+from stereo_dic.ros.reference_id import ReferenceLedger, reference_id
 from stereo_dic.ros.schedule import SIDES, Pair, PairScheduler
+from stereo_dic.ros.stamps import REASONS, StampGuard, StampMap
 from stereo_dic.ros.sync import STALE_TIMEOUT_S, StaleWatch
 from stereo_dic.ros.transform import transform_stamped
 
 MAX_PENDING_STAMPS = 30  # incomplete tile sets kept per camera before the oldest is dropped
 KEPT_IMAGES = 8  # newest images per camera kept for image statistics and overlays
-STAMP_JUMP_NS = 1_000_000_000  # stamps this far back: the stream started again
 TICK_S = 0.1
 THROUGHPUT_WINDOW_S = 10.0  # how often a graph that cannot keep up says so
 TRIANGULATE = "triangulating a pair"  # the worker job of each pair
@@ -228,6 +231,10 @@ class Reference:
     def left_px(self) -> np.ndarray:
         return self.grid.px
 
+    def raw_stamp(self, side: str) -> int:
+        """The camera's own stamp of its reference image (what its tracker calls it)."""
+        return stamp_to_ns((self.left_msg if side == "left" else self.right_msg).header.stamp)
+
 
 @dataclass(frozen=True)
 class Seeds:
@@ -235,6 +242,7 @@ class Seeds:
 
     right_px: np.ndarray
     valid: np.ndarray
+    reference_id: str = ""
 
 
 @dataclass
@@ -254,6 +262,7 @@ class Session:
     applied_motion: object = None  # the monitor's CameraMotion last corrected for
     recalibrated: str = ""  # "<camera> <angle> deg" once the extrinsics were corrected
     saved: object = None  # the core.state.ReferenceState kept in state_dir (None: not kept)
+    reference_id: str = ""  # ros.reference_id.reference_id of this reference
 
 
 @dataclass(frozen=True)
@@ -338,7 +347,12 @@ class StereoNode(DicNode):
         self._tracks = {side: _TileMerger(tile_count) for side in SIDES}
         self._received: dict[tuple[str, int], tuple[Header, CameraGrid]] = {}
         self._first_seen: dict[int, float] = {}
-        self._last_stamp: dict[str, int] = {}
+        # each camera's stamps checked (strays refused, a restarted clock re-synchronised)
+        # and mapped between the stream's clock and the camera's own (ros/stamps.py)
+        self._stamps = {side: StampGuard(side) for side in SIDES}
+        self._maps = {side: StampMap() for side in SIDES}
+        self.ledger = ReferenceLedger()
+        self._subscribers = dict.fromkeys(SIDES, 0)  # of the track requests, at the last tick
         self._last_progress = time.monotonic()
         self._missing_since, self._missing_reported = time.monotonic(), False
         self._throughput_window = (time.monotonic(), 0, 0)
@@ -365,14 +379,27 @@ class StereoNode(DicNode):
         self.add_output(topics.REL_SEEDS, PointCloud2, LATCHED_QOS)
         self.add_output(topics.REL_POINTS, PointCloud2, RESULT_QOS)
         self.add_output(topics.REL_SPECIMEN_TRANSFORM, TransformStamped, LATCHED_QOS)
+        self.add_output(topics.REL_REFERENCE_ID, String, LATCHED_QOS)
         self._tf_static = _static_broadcaster(self)
         self.overlay = overlays.PointsOverlay(self, "left/dic/overlay3d")
         self.create_service(Trigger, "~/reset_reference", self.on_reset_reference)
         self._tick_timer = self.create_timer(TICK_S, self.guard(self._tick, "timer"))
-        saved = resume.load_stereo_reference(self, self.rig)  # state_dir + resume
+        saved, corrections = self._load_saved()  # state_dir + resume
         if saved is not None:
-            self.resume(saved, resume.load_stereo_corrections(self, saved))
+            self.resume(saved, corrections)
         self._show_state()
+
+    def _load_saved(self):
+        """The saved reference and its corrections to resume, or (None, []): none saved
+        (a new test, INFO), or one that cannot be used (the test's reference is lost: ERROR,
+        and a new reference is taken)."""
+        try:
+            saved = resume.load_stereo_reference(self, self.rig)
+            return saved, (resume.load_stereo_corrections(self, saved) if saved else [])
+        except InputError as exc:
+            self.ledger.lost(f"the saved state cannot be used: {exc}")
+            self.get_logger().error(f"{self.ledger.message()}")
+            return None, []
 
     def _new_schedule(self) -> PairScheduler:
         p = self.params
@@ -395,12 +422,9 @@ class StereoNode(DicNode):
         check_image(msg)  # refuse a bad image now, not when it is needed
         if self.rig is not None:  # nor one that does not fit the calibration: it never pairs
             check_image_size(side, msg.width, msg.height, getattr(self.rig, side))
-        stamp = stamp_to_ns(msg.header.stamp)
-        last = self._last_stamp.get(side)
-        if last is not None and stamp < last - STAMP_JUMP_NS:
-            self._restart_stream(side, last, stamp)
-            last = None
-        self._last_stamp[side] = stamp if last is None else max(stamp, last)
+        stamp = self._stream_stamp(side, stamp_to_ns(msg.header.stamp))
+        if stamp is None:
+            return
         self._watch.seen(side, stamp)
         self._arrivals.seen(side, time.monotonic_ns())
         stale = self._watch.stale()  # a camera that stopped: warn (cleared by the next pair)
@@ -414,6 +438,30 @@ class StereoNode(DicNode):
         self._first_seen.setdefault(stamp, now_s())
         self.schedule.image(side, stamp)
         self._advance()
+
+    def _stream_stamp(self, side: str, raw: int) -> int | None:
+        """An image's stamp on the stream's clock, or None when it is refused (a stray stamp:
+        counted, never a new test; a camera whose clock restarted is re-synchronised)."""
+        other = SIDES[1 - SIDES.index(side)]
+        verdict = self._stamps[side].check(raw, time.monotonic() if self.bus is None else None,
+                                           partner=self._stamps[other])
+        if not verdict.accepted:
+            self.get_logger().warning(
+                f"{side} image stamped {raw} refused ({REASONS[verdict.reason]}; the stream is "
+                f"at {self._stamps[side].last_ns}); counted, the test goes on",
+                throttle_duration_sec=5.0)
+            return None
+        if verdict.resynced:
+            self.notice(f"{side} camera clock restarted (its stamps jumped by "
+                        f"{(verdict.stamp_ns - raw) / 1e9:.3f} s and went on): re-synchronised, "
+                        "the reference is kept")
+        self._maps[side].add(verdict.stamp_ns, raw)
+        return verdict.stamp_ns
+
+    def _request(self, side: str, pair: Pair) -> None:
+        """Ask ``side``'s trackers for their image of ``pair`` (by the camera's own stamp)."""
+        raw = self._maps[side].raw(pair.stamp(side))
+        self.emit(topics.track_request(side), Header(stamp=ns_to_stamp(raw)))
 
     def on_camera_info(self, side: str, msg: CameraInfo) -> None:
         if self.params["calibration_dir"]:
@@ -442,19 +490,20 @@ class StereoNode(DicNode):
     def on_left_reference(self, msg: PointCloud2) -> None:
         """The left tracker(s)' grid of a reference image (one cloud per tile)."""
         arrays, grid = clouds.read(msg, clouds.SEED_FIELDS)
-        stamp = stamp_to_ns(msg.header.stamp)
+        stamp = stamp_to_ns(msg.header.stamp)  # the left camera's own
         merged = self._grid_tiles.add(stamp, arrays, grid)
         ref = self.reference
-        if merged is None or ref is None or stamp != ref.pair.left_ns:
+        if merged is None or ref is None or stamp != ref.raw_stamp("left"):
             return  # not complete, or the grid of an older reference
         if ref.grid is not None and _same_grid(ref.grid, merged):
             return  # the grid in use, announced again (a left tracker restarted)
         self._start_matching(ref, merged)
 
     def on_track(self, side: str, msg: PointCloud2) -> None:
-        stamp = stamp_to_ns(msg.header.stamp)
+        raw = stamp_to_ns(msg.header.stamp)  # the camera's own stamp
         arrays, grid = clouds.read(msg, clouds.TRACK_FIELDS)
-        self._check_rejoined(side, stamp)
+        self._check_rejoined(side, raw)
+        stamp = self._maps[side].stream(raw)
         merged = self._tracks[side].add(stamp, arrays, grid)
         if merged is None or not self.schedule.expects(side, stamp) or \
                 not self._belongs_to_reference(side, merged):
@@ -463,23 +512,40 @@ class StereoNode(DicNode):
         self._pair_done(self.schedule.track(side, stamp))
         self._advance()
 
-    def _check_rejoined(self, side: str, stamp: int) -> None:
+    def _check_rejoined(self, side: str, raw: int) -> None:
         """A track of the reference frame that was not asked for: a tracker (or tile) of
         ``side`` restarted and took up the reference; ask it again for the pair in flight,
         whose request it may have missed while it started."""
         ref = self.reference
-        if self.phase != "tracking" or ref is None or stamp != ref.pair.stamp(side) or \
-                self.schedule.expects(side, stamp):
+        if self.phase != "tracking" or ref is None or raw != ref.raw_stamp(side) or \
+                self.schedule.expects(side, ref.pair.stamp(side)):
             return
+        self._ask_again(side, "took up the reference again")
+
+    def _ask_again(self, side: str, why: str) -> None:
         pair = self.schedule.rejoined(side, time.monotonic())
         if pair is not None:
-            self.get_logger().info(f"{side} tracker took up the reference again; pair "
-                                   f"{pair.left_ns} asked for again")
-            self.emit(topics.track_request(side), Header(stamp=ns_to_stamp(pair.stamp(side))))
+            self.get_logger().info(f"{side} tracker {why}; pair {pair.left_ns} asked for "
+                                   "again")
+            self._request(side, pair)
+
+    def _check_new_trackers(self) -> None:
+        """Live: a camera with more track-request subscribers than at the last tick has a
+        tracker that (re)started or resumed; the request in flight may have been sent while
+        it was down, so it is sent again at once (a resumed tracker does not track the
+        reference frame, so this is how it announces itself)."""
+        if self.bus is not None:
+            return
+        for side in SIDES:
+            count = self.outputs[topics.track_request(side)].get_subscription_count()
+            if count > self._subscribers[side] and self.phase == "tracking":
+                self._ask_again(side, "subscribed (a tracker started)")
+            self._subscribers[side] = count
 
     def on_reset_reference(self, request, response):
         """A new reference pair: the next complete image pair."""
-        self._new_reference("a new reference pair was asked for (~/reset_reference)")
+        self._new_reference("a new reference pair was asked for (~/reset_reference)",
+                            operator=True)
         response.success = True
         response.message = "the next complete image pair becomes the reference"
         return response
@@ -497,8 +563,7 @@ class StereoNode(DicNode):
             # images (and are dropped as such), not as finished tracks
             if self.worker.busy(TRIANGULATE) < 2:
                 for side, pair in self.schedule.requests(time.monotonic()):
-                    self.emit(topics.track_request(side),
-                              Header(stamp=ns_to_stamp(pair.stamp(side))))
+                    self._request(side, pair)
         self._show_state()
 
     def _trackers_missing(self) -> list[str]:
@@ -558,6 +623,7 @@ class StereoNode(DicNode):
             return  # a newer reference was chosen meanwhile
         ref.right_px, ref.valid = seeds.right_px, seeds.valid
         self.phase = "tracking"
+        self._adopt_reference(seeds.reference_id, ref.left_msg.header.stamp)
         self._last_progress = time.monotonic()
         self.emit(topics.REL_SEEDS, clouds.make(
             ref.right_msg.header.stamp, _frame(ref.right_msg, "right"), ref.grid.grid_shape,
@@ -565,6 +631,27 @@ class StereoNode(DicNode):
         self._announce_reference(ref.left_msg.header.stamp)
         self.schedule.set_ready("right", time.monotonic())
         self._advance()
+
+    def _adopt_reference(self, new_id: str, stamp) -> None:
+        """The outputs belong to reference ``new_id`` from now on: latched on
+        dic/reference_id (live; offline the pairs' statuses carry it, and the results bag
+        keeps messages with a header), and on /diagnostics at once when it is a change (ERROR,
+        or WARN for the operator's reset)."""
+        if self.bus is None:
+            self.emit(topics.REL_REFERENCE_ID, String(data=new_id))
+        if self.ledger.adopt(new_id):
+            log = (self.get_logger().error if self.ledger.level == REFERENCE_ERROR
+                   else self.get_logger().warning)
+            log(self.ledger.message())
+            self.publish_health(stamp=stamp)
+
+    def standing_statuses(self) -> list:
+        """``<node>/reference``: the reference in use, and how it changed."""
+        level = {REFERENCE_OK: diagnostics.OK, REFERENCE_ERROR: diagnostics.ERROR}.get(
+            self.ledger.level, diagnostics.WARN)
+        resyncs = {f"{side}_clock_resyncs": self._stamps[side].resyncs for side in SIDES}
+        return [diagnostics.status(f"{self.health.name}/reference", level,
+                                   self.ledger.message(), {**self.ledger.values(), **resyncs})]
 
     def _announce_reference(self, stamp) -> None:
         """Once per reference: the specimen frame as a transform (latched, and on /tf_static
@@ -616,7 +703,10 @@ class StereoNode(DicNode):
             # rather than published with one tile's band missing
             self.schedule.dropped["not_tracked"] += 1
             return
-        job = PairInput(self.reference.pair, pair, lh, lt, rt,
+        # stamped like the pair on the stream's clock (a re-synchronised camera's tracks
+        # carry its own stamps)
+        header = Header(stamp=ns_to_stamp(pair.left_ns), frame_id=lh.frame_id)
+        job = PairInput(self.reference.pair, pair, header, lt, rt,
                         self.images["left"].get(pair.left_ns),
                         self.images["right"].get(pair.right_ns),
                         self._first_seen.pop(pair.left_ns, now_s()))
@@ -637,6 +727,7 @@ class StereoNode(DicNode):
                                 reference_timeout_s=p["wait_timeout_s"])
         for text in self.schedule.expire(now):
             self.notice(text)
+        self._check_new_trackers()
         ref = self.reference
         missing = self.phase == "choose" and self.rig is not None and self._trackers_missing()
         if not missing:
@@ -671,25 +762,16 @@ class StereoNode(DicNode):
                         "dropped whole; a coarser grid (tracker.step), fewer points (roi) or "
                         "a lower camera rate lets it keep up")
 
-    def _new_reference(self, why: str) -> None:
+    def _new_reference(self, why: str, *, operator: bool = False) -> None:
         if self.reference is not None:
             self.notice(why)
+        if self.ledger.current:  # the outputs so far belong to a reference that is given up
+            self.ledger.lost(why, operator=operator)
+            self.publish_health()
         self.reference = None
         self.phase = "choose"
         self.schedule.stop()
         self.schedule.latest = None  # the next pair, not one already seen
-
-    def _restart_stream(self, side: str, last: int, stamp: int) -> None:
-        """A camera's stamps went back: another recording, or a camera restarted."""
-        self.notice(f"{side} image stamps went back by {(last - stamp) / 1e9:.1f} s (a camera "
-                    "restarted or a bag played again): a new reference pair is taken")
-        self._last_stamp.clear()
-        self.schedule.restart()
-        self.reference = None
-        self.phase = "choose"
-        self._watch = StaleWatch(SIDES, timeout_s=STALE_TIMEOUT_S)
-        for kept in self.images.values():
-            kept.clear()
 
     def _show_state(self) -> None:
         ref = self.reference
@@ -712,8 +794,12 @@ class StereoNode(DicNode):
 
     def _count_drops(self) -> None:
         """The scheduler's counts by cause are the node's dropped pairs."""
-        self.health.dropped_by_cause = self.schedule.drop_counts()
-        self.health.dropped_frames = sum(self.health.dropped_by_cause.values())
+        by_cause = self.schedule.drop_counts()
+        self.health.dropped_frames = sum(by_cause.values())  # pairs
+        for side in SIDES:  # images refused for their stamps (not pairs: not in the sum)
+            by_cause.update({f"{side}_stamp_{reason}": n
+                             for reason, n in self._stamps[side].refused.items()})
+        self.health.dropped_by_cause = by_cause
 
     # ------------------------------------------------------------------ work (worker thread)
     def _work_match(self, ref: Reference, grid: CameraGrid, rig, params: dict) -> Seeds:
@@ -726,6 +812,8 @@ class StereoNode(DicNode):
             & np.all(np.isfinite(right_px), 1)
         self._session = _new_session(ref.pair, grid.grid_shape, left_px, right_px, valid,
                                      rig, params)
+        self._session.reference_id = reference_id(ref.pair.left_ns, left, left_px, right_px,
+                                                  valid)
         self.get_logger().info(
             f"reference pair {ref.pair.left_ns}: {int(valid.sum())}/{valid.size} points "
             f"matched in {1e3 * (now_s() - t0):.0f} ms")
@@ -733,7 +821,7 @@ class StereoNode(DicNode):
             self, left_image=np.array(left), right_image=np.array(right), left_px=left_px,
             right_px=right_px, valid=valid, grid_shape=grid.grid_shape,
             stamp_ns=ref.pair.left_ns, ids=grid["id"], rig=rig)
-        return Seeds(right_px, valid)
+        return Seeds(right_px, valid, self._session.reference_id)
 
     def _work_pair(self, job: PairInput) -> Triangulated | None:
         session = self._session
@@ -768,7 +856,7 @@ class StereoNode(DicNode):
         mean_zncc = float(zncc.mean()) if zncc.size else float("nan")
         report = {"stamp": int(job.pair.left_ns), "valid_fraction": result.valid_fraction,
                   "epipolar_rms_px": result.epipolar_rms_px, "mean_zncc": mean_zncc,
-                  "warnings": warnings}
+                  "warnings": warnings, "reference_id": session.reference_id}
         if session.recalibrated:
             report["recalibrated"] = session.recalibrated
         self.last_pair_report = report
@@ -818,6 +906,8 @@ class StereoNode(DicNode):
         self._session = _new_session(pair, saved.grid_shape, ref.left_px, ref.right_px,
                                      ref.valid, self.rig, self.params)
         self._session.saved = saved
+        self._session.reference_id = reference_id(pair.left_ns, saved.left_image, saved.points,
+                                                  saved.right_points, saved.right_valid)
         for side, rotation in corrections:
             self._session.reconstructor.correct_camera_motion(side, rotation)
             angle = np.degrees(np.linalg.norm(rotation_vector(rotation)))
@@ -829,6 +919,7 @@ class StereoNode(DicNode):
         self.emit(topics.REL_SEEDS, clouds.make(
             right_msg.header.stamp, topics.RIGHT_FRAME, saved.grid_shape,
             {"x": ref.right_px[:, 0], "y": ref.right_px[:, 1]}, ref.valid, ids))
+        self._adopt_reference(self._session.reference_id, left_msg.header.stamp)
         self._announce_reference(left_msg.header.stamp)
 
 

@@ -40,7 +40,7 @@ from std_srvs.srv import Trigger
 
 from stereo_dic.core.tracking.guards import guarded_track
 from stereo_dic.errors import InputError
-from stereo_dic.nodes import clouds, overlays, resume
+from stereo_dic.nodes import clouds, diagnostics, overlays, resume
 from stereo_dic.nodes.common import (
     IMAGE_QOS,
     LATCHED_QOS,
@@ -53,6 +53,7 @@ from stereo_dic.nodes.common import (
 from stereo_dic.nodes.parameters import ParamSpec, odd, settings_from, specs_from_dataclass
 from stereo_dic.ros import topics
 from stereo_dic.ros.image import check_image, image_to_gray, ns_to_stamp, stamp_to_ns
+from stereo_dic.ros.stamps import REASONS, StampGuard
 
 PREFIX = "tracker."
 MODES = ("stereo", "2d")
@@ -200,6 +201,8 @@ class TrackerNode(DicNode):
         self._seeds: Seeds | None = None  # the stereo node's latest (right camera)
         self._seeds_in_use: Seeds | None = None
         self._want_reset = False
+        self._stamps = StampGuard(self.camera)  # strays refused, a restarted clock followed
+        self._state_error = ""  # the saved state could not be used (resume)
         self._wait = _Waiting("the reference pair from the stereo node" if self.mode == "stereo"
                               else f"the first {self.camera}/image_raw image")
         # worker thread: the session it tracks with
@@ -220,9 +223,28 @@ class TrackerNode(DicNode):
         self.overlay = overlays.TrackOverlay(self, overlays.track_topic(cam, *self.tile))
         self.create_service(Trigger, "~/reset_reference", self.on_reset_reference)
         self._watch = self.create_timer(1.0, self.guard(self._check_waiting, "timer"))
-        resumed = resume.load_tracker_reference(self)  # state_dir + resume
+        resumed = self._load_saved()  # state_dir + resume
         if resumed is not None:
             self.resume(*resumed)
+
+    def _load_saved(self):
+        """The saved reference to resume, or None: none saved (a new test, INFO), or one that
+        cannot be used (an ERROR on /diagnostics; a stereo tracker takes up the stereo node's
+        reference from its latched topics, a 2D one takes a new reference)."""
+        try:
+            return resume.load_tracker_reference(self)
+        except InputError as exc:
+            then = ("the stereo node's reference is taken up from its latched topics"
+                    if self.mode == "stereo" else "the next image becomes a new reference")
+            self._state_error = f"the saved state cannot be used ({exc}); {then}"
+            self.get_logger().error(self._state_error)
+            return None
+
+    def standing_statuses(self) -> list:
+        if not self._state_error:
+            return []
+        return [diagnostics.status(f"{self.health.name}/reference", diagnostics.ERROR,
+                                   self._state_error, {"cause": self._state_error})]
 
     @property
     def tracker(self):
@@ -240,6 +262,8 @@ class TrackerNode(DicNode):
             raise InputError(f"image shape {msg.width}x{msg.height} differs from the reference "
                              f"image's {self._shape[1]}x{self._shape[0]}")
         stamp = stamp_to_ns(msg.header.stamp)
+        if not self._stamp_accepted(stamp):
+            return
         if self.mode == "2d":
             self._image_2d(msg, stamp)
             return
@@ -252,6 +276,26 @@ class TrackerNode(DicNode):
             self.images.popitem(last=False)
             self.health.dropped(cause="buffer_full")
         self._serve()
+
+    def _stamp_accepted(self, stamp: int) -> bool:
+        """Refuse a stray stamp (0, out of order, far from the stream: counted); follow a
+        camera clock that restarted (ros/stamps.py). Images and requests keep the camera's own
+        stamps: the stereo node asks for those."""
+        verdict = self._stamps.check(stamp, time.monotonic() if self.bus is None else None)
+        if not verdict.accepted:
+            self.health.dropped(cause=f"stamp_{verdict.reason}")
+            self.get_logger().warning(
+                f"image stamped {stamp} refused ({REASONS[verdict.reason]}); counted, the test "
+                "goes on", throttle_duration_sec=5.0)
+            return False
+        if verdict.resynced:
+            self.notice(f"the {self.camera} camera clock restarted (stamps from {stamp} on): "
+                        "followed, the reference is kept")
+            self.images.clear()  # of the old clock: nobody asks for them any more
+            self.requests.clear()
+            if self.last_ns is not None:
+                self.last_ns = min(self.last_ns, stamp - 1)
+        return True
 
     def on_request(self, msg: Header) -> None:
         """The stereo node asks for the image of this stamp. It has one request in flight per

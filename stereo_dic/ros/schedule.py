@@ -83,7 +83,6 @@ class PairScheduler:
         self.dropped: Counter[str] = Counter()
         self.processed = 0
         self._tracked = {s: 0 for s in SIDES}  # tracks answered, per camera
-        self._unpaired_before = 0
         self._newest_ns = 0
         self._start_window(0)
 
@@ -136,15 +135,6 @@ class PairScheduler:
         self.backlog.clear()
         self.in_flight = {s: None for s in SIDES}
         self.ready = {s: False for s in SIDES}
-
-    def restart(self) -> None:
-        """The streams started again with earlier stamps (a camera restarted, a bag replayed):
-        forget everything but the counts."""
-        self.stop()
-        self._unpaired_before += self.unpaired
-        self._sync = PairSynchronizer(self._paired, slop_s=self._sync.slop_ns / NS_PER_S,
-                                      queue_size=self._sync.queue_size)
-        self.latest = None
 
     def rejoined(self, side: str, now: float) -> Pair | None:
         """``side``'s trackers took up the reference again while tracking (one restarted): a
@@ -241,7 +231,7 @@ class PairScheduler:
 
     @property
     def unpaired(self) -> int:
-        return self._unpaired_before + self._sync.dropped_left + self._sync.dropped_right
+        return self._sync.dropped_left + self._sync.dropped_right
 
     def drop_counts(self) -> dict[str, int]:
         """Dropped pairs (images for ``unpaired``) by cause."""

@@ -19,6 +19,7 @@ REL_SPECIMEN_TRANSFORM = "dic/specimen_transform"
 # Between the nodes of the graph (docs/live.md): the reference pair and who tracks what.
 REL_LEFT_REFERENCE = "left/dic/reference"
 REL_SEEDS = "right/dic/seeds"
+REL_REFERENCE_ID = "dic/reference_id"  # latched std_msgs/String (docs/live.md)
 
 
 def image(camera: str) -> str:
