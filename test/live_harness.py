@@ -188,6 +188,45 @@ class LiveRun:
         self._log.close()
 
 
+def play_through(run: LiveRun, seconds: float, *, during=None) -> tuple[Received, str]:
+    """Spin while the player plays (at most ``seconds`` + 90 s), calling ``during(run)``
+    between spins, then 6 s more; asserts the player finished and a reference was taken."""
+    deadline = time.monotonic() + seconds + 90
+    while run.player.poll() is None and time.monotonic() < deadline:
+        run.watcher.spin(0.2)
+        if during is not None:
+            during(run)
+    run.watcher.spin(6.0)
+    log = run.log()
+    assert run.player.poll() == 0, log[-3000:]
+    assert run.watcher.got.reference_ns is not None, log[-3000:]
+    return run.watcher.got, log
+
+
+def node_pid(run: LiveRun, name: str) -> int | None:
+    """The pid of the node process ``name`` that `stereo-dic run --processes` started."""
+    children = f"/proc/{run.graph.pid}/task/{run.graph.pid}/children"
+    for pid in open(children).read().split():
+        try:
+            cmd = open(f"/proc/{pid}/cmdline", "rb").read().split(b"\0")
+        except OSError:
+            continue
+        if f"__node:={name}".encode() in cmd:
+            return int(pid)
+    return None
+
+
+def kill_node_when(run: LiveRun, name: str, pairs: int) -> bool:
+    """SIGKILL (no clean-up at all) node process ``name`` once ``pairs`` pairs came out after
+    the reference; True when it was killed now."""
+    got = run.watcher.got
+    pid = node_pid(run, name) if got.reference_ns is not None and len(got.points) >= pairs \
+        else None
+    if pid is not None:
+        os.kill(pid, signal.SIGKILL)
+    return pid is not None
+
+
 def bag_from(bag: Path, out: Path, first_stamp_ns: int) -> Path:
     """A copy of ``bag`` from ``first_stamp_ns`` on (what the live graph saw as its test)."""
     with BagWriter(out, storage="mcap") as writer:

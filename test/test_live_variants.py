@@ -5,8 +5,6 @@ compared with `stereo-dic process` of the same bag from the live reference pair 
 test_live.py for the assertions' meaning)."""
 from __future__ import annotations
 
-import os
-import signal
 import time
 
 import pytest
@@ -14,7 +12,9 @@ from live_harness import (
     LiveRun,
     bag_stamps,
     compare,
+    kill_node_when,
     offline_from,
+    play_through,
 )
 
 from stereo_dic.synthetic.plate_stream import rigid_motions, write_plate_bag
@@ -31,16 +31,7 @@ def bag(tmp_path_factory):
 
 
 def _run(run: LiveRun, pairs: int, rate: float, *, during=None):
-    deadline = time.monotonic() + pairs / (RATE_HZ * rate) + 90
-    while run.player.poll() is None and time.monotonic() < deadline:
-        run.watcher.spin(0.2)
-        if during is not None:
-            during(run)
-    run.watcher.spin(6.0)
-    log = run.log()
-    assert run.player.poll() == 0, log[-3000:]
-    assert run.watcher.got.reference_ns is not None, log[-3000:]
-    return run.watcher.got, log
+    return play_through(run, pairs / (RATE_HZ * rate), during=during)
 
 
 def _nearly_all_as_offline(bag, got, log, tmp_path, pairs, *options):
@@ -85,18 +76,6 @@ def test_tiles_as_separate_processes(bag, tmp_path, ros_env):
     _nearly_all_as_offline(bag, got, log, tmp_path, 100, "--tiles", "2")
 
 
-def _node_pid(run: LiveRun, name: str) -> int | None:
-    children = f"/proc/{run.graph.pid}/task/{run.graph.pid}/children"
-    for pid in open(children).read().split():
-        try:
-            cmd = open(f"/proc/{pid}/cmdline", "rb").read().split(b"\0")
-        except OSError:
-            continue
-        if f"__node:={name}".encode() in cmd:
-            return int(pid)
-    return None
-
-
 def test_a_tracker_killed_mid_stream_is_restarted_and_rejoins(bag, tmp_path, ros_env):
     """SIGKILL (no clean-up) of the right tracker 20 pairs into the stream: `stereo-dic run`
     starts it again, it takes up the current reference from the latched topics by itself
@@ -105,12 +84,7 @@ def test_a_tracker_killed_mid_stream_is_restarted_and_rejoins(bag, tmp_path, ros
     killed_at: list[float] = []
 
     def kill_when_due(run):
-        got = run.watcher.got
-        if killed_at or got.reference_ns is None or len(got.points) < 20:
-            return
-        pid = _node_pid(run, "right_tracker")
-        if pid is not None:
-            os.kill(pid, signal.SIGKILL)
+        if not killed_at and kill_node_when(run, "right_tracker", 20):
             killed_at.append(time.monotonic())
 
     with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5) as run:

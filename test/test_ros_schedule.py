@@ -22,12 +22,17 @@ def simulate(frames: int, period: float, busy: dict[str, float], *, lose=(),
     """Run the scheduler; returns (scheduler, processed pairs, requests per side, the largest
     backlog while live). ``lose``: (side, frame) whose request is never answered;
     ``jitter_s``: a free-running right camera, its stamps up to that far from the left's
-    (paired within ``slop_s``, as the stereo node's ``sync_slop`` does)."""
+    (paired within ``slop_s``, as the stereo node's ``sync_slop`` does); ``busy[side]`` a
+    time (s) or a function of the request's time; ``timeout_s`` 0: the measured limit."""
     s = PairScheduler(max_lag_s=max_lag_s, timeout_s=timeout_s, slop_s=slop_s)
     processed: list[Pair] = []
     asked: dict[str, list[int]] = {side: [] for side in SIDES}
     answers: list[tuple[float, str, int]] = []  # (time, side, stamp)
     arrivals = [k * period for k in range(frames)]
+
+    def took(side: str, at: float) -> float:
+        b = busy[side]
+        return b(at) if callable(b) else b
     ready_right = right_ready_at <= 0
     worst_live = 0
     t = 0.0
@@ -40,14 +45,14 @@ def simulate(frames: int, period: float, busy: dict[str, float], *, lose=(),
             if k == 0:
                 s.begin(Pair(0, 0), t, ready=("left",) + (("right",) if ready_right else ()))
                 for side in SIDES if ready_right else ("left",):
-                    answers.append((t + busy[side], side, 0))
+                    answers.append((t + took(side, t), side, 0))
         if not ready_right and t >= right_ready_at:
             ready_right = True
             s.set_ready("right", t)
-            answers.append((t + busy["right"], "right", 0))
+            answers.append((t + took("right", t), "right", 0))
         for answer in sorted(a for a in answers if a[0] <= t):
             answers.remove(answer)
-            pair = s.track(answer[1], answer[2])
+            pair = s.track(answer[1], answer[2], t)
             if pair is not None:
                 processed.append(pair)
         s.expire(t)
@@ -55,12 +60,13 @@ def simulate(frames: int, period: float, busy: dict[str, float], *, lose=(),
             stamp = pair.stamp(side)
             asked[side].append(stamp)
             if (side, round(stamp / NS / period)) not in lose:
-                answers.append((t + busy[side], side, stamp))
+                answers.append((t + took(side, t), side, stamp))
         if not s.catching_up:
             worst_live = max(worst_live, s.pending)
         waiting = [s.in_flight[x] for x in SIDES if s.in_flight[x] is not None]
         times = [*arrivals[:1], *(a[0] for a in answers),
-                 *(e.asked[x] + timeout_s + 1e-6 for e in waiting for x in SIDES
+                 *(e.asked[x] + limit + 1e-6 for e in waiting for x in SIDES
+                   for limit in (s.limit(x), s.reference_timeout_s)
                    if x in e.asked and x not in e.done and s.ready[x])]
         if not ready_right:
             times.append(right_ready_at)
@@ -219,3 +225,46 @@ def test_a_free_running_camera_is_paired_and_tracked_to_the_end():
     assert [round(p.left_ns / NS / 0.1) for p in processed] == list(range(40))
     assert [p.left_ns for p in processed][1:] == asked["left"]
     assert [p.right_ns for p in processed][1:] == asked["right"]
+
+
+def _gaps(processed: list[Pair]) -> list[float]:
+    stamps = [p.left_ns / NS for p in processed]
+    return [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
+
+
+def test_slow_pairs_are_finished_and_whole_pairs_dropped():
+    """5 Mpx on a busy machine: each track takes 2.5 s, 5 pairs arrive per second. With the
+    measured limit every requested pair is finished (none given up), a steady share is
+    tracked (one pair per track time: 12 of 150 over 30 s) and the others are dropped whole,
+    the newest kept. A fixed 2 s limit threw the work in flight away: nearly nothing."""
+    s, processed, asked, worst = simulate(150, 0.2, {"left": 2.5, "right": 2.4}, timeout_s=0)
+    assert s.dropped["timeout"] == 0 and set(s.dropped) == {"busy"}
+    assert len(processed) >= 10
+    assert max(_gaps(processed)[1:]) <= 2.5 + 0.2 + 1e-9  # steady: never a stall
+    assert worst <= 3
+    assert processed[-1].left_ns >= round(135 * 0.2 * NS)  # the newest pairs
+    assert 2.4 <= s.limit("right") / 3 <= 2.5
+    fixed, done, _, _ = simulate(150, 0.2, {"left": 2.5, "right": 2.4}, timeout_s=2.0)
+    assert len(done) <= 2 and fixed.dropped["timeout"] > 10
+
+
+def test_a_lost_track_costs_the_measured_limit_only():
+    """Tracks take 0.05 s; one right track is lost: given up after the floor of the
+    measured limit (2 s), not later, and the cameras go on."""
+    s, processed, _, _ = simulate(60, 0.1, {"left": 0.05, "right": 0.05},
+                                  lose={("right", 20)}, timeout_s=0)
+    assert s.dropped["timeout"] == 1
+    assert s.limit("right") == 2.0  # 3 x 0.05 s is below the floor
+    assert len(processed) >= 60 - 1 - 22  # the 2 s wait drops at most its own pairs as busy
+    assert processed[-1].left_ns == round(59 * 0.1 * NS)
+
+
+def test_the_limit_follows_tracks_that_become_slower():
+    """The machine gets busy after 5 s: tracks that took 0.1 s take 3 s. The first of them
+    run into the 2 s limit, but their late answers are timed too, so the limit grows and the
+    graph goes on tracking (a fixed limit would give every pair up from then on)."""
+    busy = {side: (lambda at: 0.1 if at < 5.0 else 3.0) for side in SIDES}
+    s, processed, _, _ = simulate(200, 0.1, busy, timeout_s=0)
+    late = [p for p in processed if p.left_ns > 10 * NS]
+    assert s.dropped["timeout"] <= 6
+    assert len(late) >= 3 and s.limit("left") >= 3 * 3.0

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from stereo_dic.nodes.calibration_node import CalibrationNode
-from stereo_dic.nodes.common import NAMESPACE, ignore_interrupts
+from stereo_dic.nodes.common import NAMESPACE, StopRequest
 from stereo_dic.nodes.parameters import load_params_file, overrides_for
 from stereo_dic.nodes.stereo_node import StereoNode
 from stereo_dic.nodes.strain_node import StrainNode
@@ -98,24 +98,27 @@ def create_nodes(specs: Sequence[NodeSpec], *, context=None, params_file: str | 
 
 def run_composed(specs: Sequence[NodeSpec], *, params_file: str | None = None,
                  namespace: str = NAMESPACE) -> None:
-    """All nodes in this process on one executor, until Ctrl-C."""
+    """All nodes in this process on one executor, until Ctrl-C or SIGTERM (a clean stop:
+    common.StopRequest)."""
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
     from stereo_dic.ros.dds import use_large_image_transport
-    use_large_image_transport()  # before rclpy starts DDS (unless the user chose a profile)
-    rclpy.init()
+    stop = StopRequest()
     nodes = []
     try:
+        use_large_image_transport()  # before rclpy starts DDS (unless the user chose a profile)
+        rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
         nodes = create_nodes(specs, params_file=params_file, namespace=namespace)
         executor = SingleThreadedExecutor()
         for node in nodes:
             executor.add_node(node)
-        executor.spin()
+        stop.spin(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        ignore_interrupts()
+        stop.stopping()
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
@@ -153,8 +156,8 @@ def start_processes(specs: Sequence[NodeSpec], *, params_file: str | None = None
 
 
 def stop_processes(procs: Sequence[subprocess.Popen], timeout: float = 10.0) -> None:
-    """SIGINT each child (a clean rclpy shutdown), then SIGTERM (SIGINT is ignored by children
-    of a non-interactive shell's background job), then kill what is left."""
+    """SIGINT each child (a clean stop: common.StopRequest), then SIGTERM, then kill what is
+    left after ``timeout`` s."""
     import signal
     import time
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -176,41 +179,57 @@ RESPAWN_WINDOW_S = 60.0
 
 def run_processes(specs: Sequence[NodeSpec], *, params_file: str | None = None,
                   namespace: str = NAMESPACE) -> int:
-    """Start one process per node and wait; Ctrl-C (or SIGTERM) stops them all.
+    """Start one process per node and wait; Ctrl-C, SIGTERM or SIGHUP stop them all (each
+    node exits cleanly on its signal; what is left after a few seconds is killed).
 
     A node process that dies is started again (as launch's ``respawn``): it takes up the
-    current reference by itself (docs/live.md). One that dies more than ``RESPAWN_LIMIT``
-    times a minute stops the graph with exit status 1."""
-    import signal
-    import time
-
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, interrupt)
-    procs = start_processes(specs, params_file=params_file, namespace=namespace)
-    deaths: list[list[float]] = [[] for _ in specs]
+    current reference by itself (docs/live.md). Never while the graph is stopping: a Ctrl-C
+    in a terminal reaches the nodes and this process at once, and a node that exited on it
+    is not a node that died. One that dies more than ``RESPAWN_LIMIT`` times a minute stops
+    the graph with exit status 1."""
+    stop = StopRequest()
+    stop.stopping()  # a signal only ends the loop below (never half-way through starting)
+    procs: list[subprocess.Popen] = []
     try:
-        while True:
-            for i, p in enumerate(procs):
-                if p.poll() is None:
-                    continue
-                now = time.monotonic()
-                deaths[i] = [t for t in deaths[i] if now - t < RESPAWN_WINDOW_S] + [now]
-                name = specs[i].name
-                if len(deaths[i]) > RESPAWN_LIMIT:
-                    raise RuntimeError(f"node {name} exited {len(deaths[i])} times within "
-                                       f"{RESPAWN_WINDOW_S:g} s (last status {p.returncode}); "
-                                       "see its log above")
-                print(f"stereo-dic run: node {name} exited with {p.returncode}; starting it "
-                      "again", file=sys.stderr, flush=True)
-                procs[i] = start_processes([specs[i]], params_file=params_file,
-                                           namespace=namespace)[0]
-            time.sleep(0.5)
+        procs += start_processes(specs, params_file=params_file, namespace=namespace)
+        _watch_processes(specs, procs, stop, params_file=params_file, namespace=namespace)
     except KeyboardInterrupt:
-        return 0
+        pass
     except RuntimeError as exc:
         print(f"stereo-dic run: {exc}", file=sys.stderr)
         return 1
     finally:
         stop_processes(procs)
+    return 0
+
+
+STOPPED_BY_SIGNAL_GRACE_S = 1.0  # a node that exited on a stop signal: is the graph stopping?
+
+
+def _watch_processes(specs: Sequence[NodeSpec], procs: list[subprocess.Popen],
+                     stop: StopRequest, *, params_file: str | None, namespace: str) -> None:
+    """Respawn the node processes that die until a stop is requested."""
+    import signal
+    import time
+    deaths: list[list[float]] = [[] for _ in specs]
+    stop_statuses = {0, -signal.SIGINT, -signal.SIGTERM, -signal.SIGHUP}
+    while not stop.requested:
+        for i, p in enumerate(procs):
+            if p.poll() is None:
+                continue
+            if p.returncode in stop_statuses and stop.event.wait(STOPPED_BY_SIGNAL_GRACE_S):
+                return  # it exited on the signal that stops the graph
+            if stop.requested:
+                return
+            now = time.monotonic()
+            deaths[i] = [t for t in deaths[i] if now - t < RESPAWN_WINDOW_S] + [now]
+            name = specs[i].name
+            if len(deaths[i]) > RESPAWN_LIMIT:
+                raise RuntimeError(f"node {name} exited {len(deaths[i])} times within "
+                                   f"{RESPAWN_WINDOW_S:g} s (last status {p.returncode}); "
+                                   "see its log above")
+            print(f"stereo-dic run: node {name} exited with {p.returncode}; starting it "
+                  "again", file=sys.stderr, flush=True)
+            procs[i] = start_processes([specs[i]], params_file=params_file,
+                                       namespace=namespace)[0]
+        stop.event.wait(0.5)

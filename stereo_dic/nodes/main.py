@@ -10,27 +10,32 @@ from __future__ import annotations
 import sys
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
 
 from stereo_dic.nodes.catalog import warn_unknown_parameters
-from stereo_dic.nodes.common import ignore_interrupts
+from stereo_dic.nodes.common import StopRequest
 from stereo_dic.nodes.graph import NODE_CLASSES
 from stereo_dic.ros.dds import use_large_image_transport
 
 
 def spin(kind: str, args: list[str] | None = None) -> None:
-    """Run one node of ``kind`` (tracker, stereo, strain, calibration) until it is stopped."""
-    use_large_image_transport()  # before rclpy starts DDS
-    rclpy.init(args=args)
+    """Run one node of ``kind`` (tracker, stereo, strain, calibration) until it is stopped
+    (SIGINT, SIGTERM: a clean exit with status 0, no traceback; common.StopRequest)."""
+    stop = StopRequest()
     node = None
     try:
+        use_large_image_transport()  # before rclpy starts DDS
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         node = NODE_CLASSES[kind]()
         warn_unknown_parameters(node)
-        rclpy.spin(node)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        stop.spin(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        ignore_interrupts()  # a second Ctrl-C (or the runner's SIGINT) must not cut clean-up
+        stop.stopping()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

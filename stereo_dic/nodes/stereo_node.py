@@ -21,10 +21,13 @@ The stereo node is the one node that sees both cameras, so it decides (docs/live
    with one DiagnosticArray per pair on ``/diagnostics`` (valid fraction, epipolar RMS, the
    rig-health warnings).
 
-Every wait has a time limit: a requested track that does not come within ``track_timeout_s``
-gives the pair up (the cameras get the next one); a reference pair the left tracker(s) have not
-answered within ``wait_timeout_s`` is replaced by the newest pair; stamps that jump back (a
-camera restarted, a bag replayed) start a new reference. Each is a WARN on ``/diagnostics``.
+Every wait has a time limit: a requested track that does not come within its limit (measured
+from the tracks' own times, or ``track_timeout_s``) gives the pair up (the cameras get the next
+one); a reference pair the left tracker(s) have not answered within ``wait_timeout_s`` is
+replaced by the newest pair. Each is a WARN on ``/diagnostics``. Stamps that go back are a
+clock event, not a new test (``ros/stamps.py``): strays are refused and counted, a restarted
+camera clock is re-synchronised. The reference in use is ``dic/reference_id`` (latched) and
+the ``reference_id`` of every pair's status; a reference that cannot be kept is an ERROR.
 ``~/reset_reference`` takes a new reference pair.
 
 ``left/dic/overlay3d`` (rgb8, rate-limited, ``overlay.*``): the left image with the points
@@ -144,8 +147,10 @@ def _health_specs() -> list[ParamSpec]:
 def _pace_specs() -> list[ParamSpec]:
     """How the node paces the graph and how long it waits (docs/live.md)."""
     return [
-        ParamSpec("track_timeout_s", 2.0, "a requested track not received within this time "
-                  "gives its pair up (the cameras are asked for the next one)", 0.05, 600.0),
+        ParamSpec("track_timeout_s", 0.0, "a requested track not received within this time "
+                  "gives its pair up (the cameras are asked for the next one); 0 = measured: "
+                  "3 x the 90th percentile of the camera's last 20 request-to-track times, at "
+                  "least 2 s (docs/live.md)", 0.0, 600.0),
         ParamSpec("max_lag_s", 5.0, "pairs a camera has not started within this time of the "
                   "newest pair are dropped (how much of the stream the cameras catch up on "
                   "after the reference pair was set up)", 0.0, 600.0),
@@ -355,7 +360,8 @@ class StereoNode(DicNode):
         self._subscribers = dict.fromkeys(SIDES, 0)  # of the track requests, at the last tick
         self._last_progress = time.monotonic()
         self._missing_since, self._missing_reported = time.monotonic(), False
-        self._throughput_window = (time.monotonic(), 0, 0)
+        self._throughput_window = (time.monotonic(), 0, 0, 0)
+        self._share: tuple[int, int] | None = None  # pairs (tracked, arrived) in the last window
         self.last_pair_report: dict | None = None
         self._watch = StaleWatch(SIDES, timeout_s=STALE_TIMEOUT_S)
         # Live, both cameras may stop at once: then no stamp lags another, so the health timer
@@ -400,6 +406,10 @@ class StereoNode(DicNode):
             self.ledger.lost(f"the saved state cannot be used: {exc}")
             self.get_logger().error(f"{self.ledger.message()}")
             return None, []
+
+    def _now(self) -> float | None:
+        """Wall-clock time live (the tracks are timed), None offline (nothing is late)."""
+        return time.monotonic() if self.bus is None else None
 
     def _new_schedule(self) -> PairScheduler:
         p = self.params
@@ -505,11 +515,15 @@ class StereoNode(DicNode):
         self._check_rejoined(side, raw)
         stamp = self._maps[side].stream(raw)
         merged = self._tracks[side].add(stamp, arrays, grid)
-        if merged is None or not self.schedule.expects(side, stamp) or \
-                not self._belongs_to_reference(side, merged):
-            return  # incomplete, not asked for (late, or a tracker on an older reference)
+        if merged is None:
+            return  # incomplete
+        if not self.schedule.expects(side, stamp):
+            self.schedule.track(side, stamp, time.monotonic())  # late: timed, never used
+            return
+        if not self._belongs_to_reference(side, merged):
+            return  # a tracker on an older reference
         self._received[(side, stamp)] = (msg.header, merged)
-        self._pair_done(self.schedule.track(side, stamp))
+        self._pair_done(self.schedule.track(side, stamp, self._now()))
         self._advance()
 
     def _check_rejoined(self, side: str, raw: int) -> None:
@@ -651,7 +665,26 @@ class StereoNode(DicNode):
             self.ledger.level, diagnostics.WARN)
         resyncs = {f"{side}_clock_resyncs": self._stamps[side].resyncs for side in SIDES}
         return [diagnostics.status(f"{self.health.name}/reference", level,
-                                   self.ledger.message(), {**self.ledger.values(), **resyncs})]
+                                   self.ledger.message(), {**self.ledger.values(), **resyncs}),
+                self._pace_status()]
+
+    def _pace_status(self):
+        """``<node>/pace``: the share of the pairs tracked over the last window (the others
+        dropped whole), and each camera's measured track time and time limit."""
+        values: dict = {"window_s": THROUGHPUT_WINDOW_S}
+        message = "no pairs tracked yet"
+        if self._share is not None:
+            done, arrived = self._share
+            share = done / arrived if arrived else 1.0
+            values |= {"tracked_share": share, "pairs_tracked": done, "pairs_arrived": arrived}
+            message = (f"{100 * share:.0f} % of the pairs tracked in the last "
+                       f"{THROUGHPUT_WINDOW_S:g} s ({done} of {arrived})")
+        for side in SIDES:
+            times = sorted(self.schedule.track_times[side])
+            if times:
+                values[f"{side}_track_ms"] = 1e3 * times[len(times) // 2]
+            values[f"{side}_track_limit_s"] = self.schedule.limit(side)
+        return diagnostics.status(f"{self.health.name}/pace", diagnostics.OK, message, values)
 
     def _announce_reference(self, stamp) -> None:
         """Once per reference: the specimen frame as a transform (latched, and on /tf_static
@@ -752,9 +785,12 @@ class StereoNode(DicNode):
         window = self._throughput_window
         if now - window[0] < THROUGHPUT_WINDOW_S:
             return
-        done, busy = self.schedule.processed, self.schedule.dropped["busy"]
-        done_in, busy_in = done - window[1], busy - window[2]
-        self._throughput_window = (now, done, busy)
+        done, dropped = self.schedule.processed, sum(self.schedule.dropped.values())
+        done_in, dropped_in = done - window[1], dropped - window[2]
+        busy_in = self.schedule.dropped["busy"] - window[3]
+        self._throughput_window = (now, done, dropped, self.schedule.dropped["busy"])
+        if self.phase == "tracking":
+            self._share = (done_in, done_in + dropped_in)
         if self.phase == "tracking" and busy_in > 0:
             share = done_in / max(done_in + busy_in, 1)
             self.notice(f"the graph tracked {done_in} of {done_in + busy_in} pairs in the last "

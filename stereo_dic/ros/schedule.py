@@ -24,10 +24,15 @@ What is dropped, always whole pairs, and counted by cause:
   still working (the graph is behind; the newest pair is the one worth tracking);
 - ``lag``: a pair some camera has not started ``max_lag_s`` after a newer pair's stamp, or
   that only one camera had started when catching up was given up;
-- ``timeout``: a pair whose requested track has not come ``timeout_s`` after the request, by
-  the wall clock (``expire``) or by the stream's own stamps (the stream went on for
-  ``timeout_s``; deterministic on a bag): a track lost on the way, a tracker restarted; the
-  camera is asked for the next pair. A restarted tracker announces itself by tracking the
+- ``timeout``: a pair whose requested track has not come within the time limit after the
+  request, by the wall clock (``expire``) or by the stream's own stamps (the stream went on
+  for longer; deterministic on a bag): a track lost on the way, a tracker restarted; the
+  camera is asked for the next pair. The limit follows what the graph measures
+  (``timeout_s = 0``, the default): ``AUTO_FACTOR`` times the 90th percentile of the camera's
+  last ``TRACK_TIMES`` request-to-track times, at least ``AUTO_FLOOR_S``, and
+  ``reference_timeout_s`` until three are measured; so a slow pair (5 Mpx on a busy machine)
+  is finished rather than given up, and only a track that is really lost costs the limit. A
+  positive ``timeout_s`` is a fixed limit. A restarted tracker announces itself by tracking the
   reference frame again; its request in flight is then sent again at once (``rejoined``);
 - ``not_tracked`` (counted by the stereo node): a tracker answered that it could not track the
   image (it never arrived, or was refused);
@@ -38,7 +43,7 @@ pair is complete before the next image arrives.
 """
 from __future__ import annotations
 
-from collections import Counter, deque
+from collections import Counter, OrderedDict, deque
 from dataclasses import dataclass, field
 
 from stereo_dic.ros.sync import PairSynchronizer, Stamped
@@ -46,6 +51,12 @@ from stereo_dic.ros.sync import PairSynchronizer, Stamped
 SIDES = ("left", "right")
 NS_PER_S = 1_000_000_000
 CATCH_UP_CHECK_S = 2.0  # stream time over which catching up must gain on the arrivals
+TRACK_TIMES = 20  # request-to-track times kept per camera for the automatic limit
+AUTO_FACTOR = 3.0  # the automatic limit: this many times the 90th percentile of them
+AUTO_FLOOR_S = 2.0  # ... and never less
+AUTO_STREAM_FACTOR = 4.0  # by the stream's stamps, the automatic limit is this much longer
+# (a bag played slower than real time runs its stamps ahead of the wall clock)
+ASKED_KEPT = 8  # recent requests per camera whose late answers are still timed
 
 
 @dataclass(frozen=True)
@@ -83,12 +94,16 @@ class PairScheduler:
         self.dropped: Counter[str] = Counter()
         self.processed = 0
         self._tracked = {s: 0 for s in SIDES}  # tracks answered, per camera
+        self.track_times: dict[str, deque[float]] = {s: deque(maxlen=TRACK_TIMES)
+                                                     for s in SIDES}
+        self._asked: dict[str, OrderedDict[int, float]] = {s: OrderedDict() for s in SIDES}
         self._newest_ns = 0
         self._start_window(0)
 
     def configure(self, *, max_lag_s: float, timeout_s: float,
                   reference_timeout_s: float) -> None:
-        """The time limits (they may change while the graph runs)."""
+        """The time limits (they may change while the graph runs); ``timeout_s`` 0: measured
+        (``limit``)."""
         self.max_lag_ns = round(max_lag_s * NS_PER_S)
         self.timeout_s = float(timeout_s)
         # the reference frame's track comes after the tracker set up its reference (seconds
@@ -151,8 +166,12 @@ class PairScheduler:
         entry = self.in_flight[side]
         return entry is not None and entry.pair.stamp(side) == stamp_ns
 
-    def track(self, side: str, stamp_ns: int) -> Pair | None:
-        """``side``'s track of ``stamp_ns`` is complete; the pair when both are."""
+    def track(self, side: str, stamp_ns: int, now: float | None = None) -> Pair | None:
+        """``side``'s track of ``stamp_ns`` is complete (at ``now``: it is timed, even when it
+        came too late); the pair when both are."""
+        asked = self._asked[side].pop(stamp_ns, None)
+        if now is not None and asked is not None:
+            self.track_times[side].append(now - asked)
         entry = self.in_flight[side]
         if entry is None or entry.pair.stamp(side) != stamp_ns:
             return None  # not asked for, or given up (a late answer)
@@ -185,6 +204,10 @@ class PairScheduler:
         """``side``'s track of ``entry`` is due from ``now`` (and from the newest stamp)."""
         entry.asked[side] = now
         entry.asked_at_ns[side] = self._newest_ns
+        asked = self._asked[side]
+        asked[entry.pair.stamp(side)] = now
+        while len(asked) > ASKED_KEPT:
+            asked.popitem(last=False)
 
     def _next_for(self, side: str) -> _Entry | None:
         other = SIDES[1 - SIDES.index(side)]
@@ -213,17 +236,34 @@ class PairScheduler:
         out = []
         for side in SIDES:
             entry = self.in_flight[side]
-            limit = self._timeout_of(entry)
-            if (entry is None or not self.ready[side] or side in entry.done
+            if entry is None:
+                continue
+            limit = self._timeout_of(entry, side)
+            if (not self.ready[side] or side in entry.done
                     or now - entry.asked[side] <= limit):
                 continue
             self._drop(entry, "timeout")
-            out.append(f"no {side} track of pair {entry.pair.left_ns} {limit:g} s after the "
+            out.append(f"no {side} track of pair {entry.pair.left_ns} {limit:.3g} s after the "
                        "request; pair given up")
         return out
 
-    def _timeout_of(self, entry: _Entry | None) -> float:
-        return self.reference_timeout_s if entry is self._reference else self.timeout_s
+    def _timeout_of(self, entry: _Entry | None, side: str) -> float:
+        return self.reference_timeout_s if entry is self._reference else self.limit(side)
+
+    def limit(self, side: str) -> float:
+        """How long a requested track of ``side`` may take (s): ``timeout_s``, or measured."""
+        if self.timeout_s > 0:
+            return self.timeout_s
+        times = sorted(self.track_times[side])
+        if len(times) < 3:
+            return self.reference_timeout_s  # not measured yet: the first tracks after start
+        p90 = times[min(len(times) - 1, round(0.9 * (len(times) - 1)))]
+        return max(AUTO_FLOOR_S, AUTO_FACTOR * p90)
+
+    def _stream_limit_ns(self, entry: _Entry, side: str) -> float:
+        factor = AUTO_STREAM_FACTOR if self.timeout_s <= 0 and entry is not self._reference \
+            else 1.0
+        return self._timeout_of(entry, side) * factor * NS_PER_S
 
     @property
     def pending(self) -> int:
@@ -259,7 +299,7 @@ class PairScheduler:
         for side in SIDES:
             entry = self.in_flight[side]
             if entry is not None and self.ready[side] and side in entry.asked_at_ns and \
-                    pair.left_ns - entry.asked_at_ns[side] > self._timeout_of(entry) * NS_PER_S:
+                    pair.left_ns - entry.asked_at_ns[side] > self._stream_limit_ns(entry, side):
                 self._drop(entry, "timeout")  # the stream went on without this track
         newest = pair.left_ns
         late = [e for e in self.backlog if len(e.asked) < len(SIDES)
