@@ -43,7 +43,9 @@ def _alive(pid: int) -> bool:
 
 
 def _run_and_stop(tmp_path, env, args, nodes, *, sig=signal.SIGINT, group=True,
-                  sigint_ignored=False) -> str:
+                  sigint_ignored=False, after_s: float | None = None) -> str:
+    """Start the graph, and once ``nodes`` all report (or ``after_s`` after the start, while
+    they are still starting) send ``sig``; assert a clean stop of every process."""
     namespace = f"/stop_{os.getpid()}"
     warm_kernel_cache()
     log_path = tmp_path / "run.log"
@@ -60,8 +62,11 @@ def _run_and_stop(tmp_path, env, args, nodes, *, sig=signal.SIGINT, group=True,
         try:
             up = lambda: all(any(k.endswith(n) for k in watcher.got.diagnostics)  # noqa: E731
                              for n in nodes)
-            watcher.spin(90.0, until=up)
-            assert up(), log_path.read_text()[-3000:]
+            if after_s is None:
+                watcher.spin(90.0, until=up)
+                assert up(), log_path.read_text()[-3000:]
+            else:
+                watcher.spin(after_s)
             pids = _descendants(run.pid) | {run.pid}
             t0 = time.monotonic()
             if group:
@@ -79,7 +84,8 @@ def _run_and_stop(tmp_path, env, args, nodes, *, sig=signal.SIGINT, group=True,
     text = log_path.read_text()
     assert not [p for p in pids if _alive(p)], text[-3000:]
     assert took < STOP_WITHIN_S, (took, text[-3000:])
-    assert status == 0, text[-3000:]
+    # 130: the runner itself was still importing (the conventional status of a Ctrl-C)
+    assert status in ((0, 130) if after_s is not None else (0,)), text[-3000:]
     assert "Traceback" not in text, text[-3000:]
     assert "starting it again" not in text, text[-3000:]
     return text
@@ -96,6 +102,12 @@ def test_ctrl_c_of_a_background_job_stops_it_too(tmp_path, ros_env):
     """SIGINT ignored when the graph starts (as for `cmd &` in a script): the group's SIGINT
     still stops it, and the runner starts no node again."""
     _run_and_stop(tmp_path, ros_env, ("--mono", "--processes"), MONO, sigint_ignored=True)
+
+
+@pytest.mark.parametrize("after_s", [1.0, 2.5])
+def test_ctrl_c_while_the_nodes_start(tmp_path, ros_env, after_s):
+    """The nodes are still importing, warming up or subscribing: they stop as quietly."""
+    _run_and_stop(tmp_path, ros_env, ("--processes",), STEREO, after_s=after_s)
 
 
 def test_sigterm_to_the_runner_stops_the_graph(tmp_path, ros_env):

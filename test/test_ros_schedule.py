@@ -235,7 +235,7 @@ def _gaps(processed: list[Pair]) -> list[float]:
 def test_slow_pairs_are_finished_and_whole_pairs_dropped():
     """5 Mpx on a busy machine: each track takes 2.5 s, 5 pairs arrive per second. With the
     measured limit every requested pair is finished (none given up), a steady share is
-    tracked (one pair per track time: 12 of 150 over 30 s) and the others are dropped whole,
+    tracked (one pair per track time: 14 of 150 over 30 s) and the others are dropped whole,
     the newest kept. A fixed 2 s limit threw the work in flight away: nearly nothing."""
     s, processed, asked, worst = simulate(150, 0.2, {"left": 2.5, "right": 2.4}, timeout_s=0)
     assert s.dropped["timeout"] == 0 and set(s.dropped) == {"busy"}

@@ -16,9 +16,10 @@ from pathlib import Path
 from typing import Any
 
 from stereo_dic.nodes.calibration_node import CalibrationNode
-from stereo_dic.nodes.common import NAMESPACE, StopRequest
+from stereo_dic.nodes.common import NAMESPACE
 from stereo_dic.nodes.parameters import load_params_file, overrides_for
 from stereo_dic.nodes.stereo_node import StereoNode
+from stereo_dic.nodes.stopping import StopRequest
 from stereo_dic.nodes.strain_node import StrainNode
 from stereo_dic.nodes.tracker_node import TrackerNode
 
@@ -101,7 +102,7 @@ def run_composed(specs: Sequence[NodeSpec], *, params_file: str | None = None,
     """All nodes in this process on one executor, until Ctrl-C or SIGTERM (a clean stop:
     common.StopRequest)."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
     from stereo_dic.ros.dds import use_large_image_transport
@@ -115,8 +116,8 @@ def run_composed(specs: Sequence[NodeSpec], *, params_file: str | None = None,
         for node in nodes:
             executor.add_node(node)
         stop.spin(executor)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+    except KeyboardInterrupt:
+        pass  # stopped while it started
     finally:
         stop.stopping()
         for node in nodes:

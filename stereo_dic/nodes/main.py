@@ -9,22 +9,23 @@ from __future__ import annotations
 
 import sys
 
-import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.signals import SignalHandlerOptions
-
-from stereo_dic.nodes.catalog import warn_unknown_parameters
-from stereo_dic.nodes.common import StopRequest
-from stereo_dic.nodes.graph import NODE_CLASSES
-from stereo_dic.ros.dds import use_large_image_transport
+from stereo_dic.nodes.stopping import StopRequest  # light: before the heavy imports
 
 
 def spin(kind: str, args: list[str] | None = None) -> None:
     """Run one node of ``kind`` (tracker, stereo, strain, calibration) until it is stopped
-    (SIGINT, SIGTERM: a clean exit with status 0, no traceback; common.StopRequest)."""
+    (SIGINT, SIGTERM: a clean exit with status 0, no traceback, even while it starts)."""
     stop = StopRequest()
     node = None
+    rclpy = None
     try:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+
+        from stereo_dic.nodes.catalog import warn_unknown_parameters
+        from stereo_dic.nodes.graph import NODE_CLASSES
+        from stereo_dic.ros.dds import use_large_image_transport
         use_large_image_transport()  # before rclpy starts DDS
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         node = NODE_CLASSES[kind]()
@@ -32,13 +33,14 @@ def spin(kind: str, args: list[str] | None = None) -> None:
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         stop.spin(executor)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+    except KeyboardInterrupt:
+        pass  # stopped while it started
     finally:
         stop.stopping()
         if node is not None:
             node.destroy_node()
-        rclpy.try_shutdown()
+        if rclpy is not None:
+            rclpy.try_shutdown()
 
 
 def tracker_node() -> None:
