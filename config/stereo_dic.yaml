@@ -187,7 +187,7 @@
     max_reprojection_px: 2.0
     # compute image sharpness and brightness (for the defocus and lighting warnings) every n-th pair, reusing them in between (about 50 ms per 1 Mpx pair); 0 = never
     image_statistics_every: 5
-    # a requested track not received within this time gives its pair up (the cameras are asked for the next one); 0 = measured: 3 x the 90th percentile of the camera's last 20 request-to-track times, at least 2 s (docs/live.md)
+    # a requested track not received within this time gives its pair up (the cameras are asked for the next one); 0 = measured: 5 x the slowest of the camera's last 10 request-to-track times, at least 2 s (docs/live.md)
     track_timeout_s: 0.0
     # pairs a camera has not started within this time of the newest pair are dropped (how much of the stream the cameras catch up on after the reference pair was set up)
     max_lag_s: 5.0

@@ -188,6 +188,18 @@ class LiveRun:
         self._log.close()
 
 
+STEREO_NODES = ("/stereo_node", "/left_tracker", "/right_tracker")
+
+
+def play_when_up(run: LiveRun, nodes: Sequence[str] = STEREO_NODES) -> None:
+    """Start the player once ``nodes`` report on /diagnostics (they are up), so that a test
+    has its whole stream after the start of the graph."""
+    got = run.watcher.got
+    run.watcher.spin(60.0, until=lambda: all(any(k.endswith(n) for k in got.diagnostics)
+                                             for n in nodes))
+    run.play()
+
+
 def play_through(run: LiveRun, seconds: float, *, during=None) -> tuple[Received, str]:
     """Spin while the player plays (at most ``seconds`` + 90 s), calling ``during(run)``
     between spins, then 6 s more; asserts the player finished and a reference was taken."""

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from live_harness import LiveRun, compare, kill_node_when, offline_from, play_through
+from live_harness import LiveRun, compare, kill_node_when, offline_from, play_through, play_when_up
 
 from stereo_dic.ros.bag import BagWriter, read_messages
 from stereo_dic.ros.image import ns_to_stamp, stamp_to_ns
@@ -77,15 +77,6 @@ def _watch_reference_ids(run: LiveRun, into: list[str]) -> None:
                                          qos.results_qos())
 
 
-def _start(run: LiveRun) -> None:
-    """Play once the nodes are up (they report on /diagnostics), so the test has its length
-    after the reference."""
-    names = ("/stereo_node", "/left_tracker", "/right_tracker")
-    run.watcher.spin(60.0, until=lambda: all(any(k.endswith(n) for k in run.watcher.got.diagnostics)
-                                             for n in names))
-    run.play()
-
-
 def _live(played: Path, tmp_path: Path, env, *, during=None):
     """The graph with state folders, the bag played once the nodes are up; (what the watcher
     got, the log, the reference_id of every pair's status)."""
@@ -93,7 +84,7 @@ def _live(played: Path, tmp_path: Path, env, *, during=None):
     with LiveRun(played, tmp_path / "live.log", env, rate=PLAY_RATE,
                  params=_state_params(tmp_path)) as run:
         _watch_reference_ids(run, ids)
-        _start(run)
+        play_when_up(run)
         got, log = play_through(run, PAIRS / (RATE_HZ * PLAY_RATE), during=during)
     return got, log, ids
 

@@ -15,6 +15,7 @@ from live_harness import (
     kill_node_when,
     offline_from,
     play_through,
+    play_when_up,
 )
 
 from stereo_dic.synthetic.plate_stream import rigid_motions, write_plate_bag
@@ -124,25 +125,32 @@ def _record_tracks(run: LiveRun, camera: str, into: list[tuple[float, int]]) -> 
 
 
 def test_5_mpx_at_5_hz_degrades_by_dropping_whole_pairs(tmp_path, ros_env):
-    """2448 x 2048 at 5 Hz is more than this 2-core machine tracks: the graph drops whole pairs
-    (counted), publishes complete and accurate ones, and never stalls. 30 s of stream (20
-    renderings played back and forth); each pair is checked against the plate's known motion
-    (an offline run of 150 such pairs would take minutes)."""
+    """2448 x 2048 at 5 Hz is more than this 2-core machine tracks: the graph finishes every
+    pair it asks for (the time limits follow the measured track times), drops the others
+    whole (counted), delivers a steady share, says which on /diagnostics, and never stalls.
+    50 s of stream after the nodes are up (20 renderings played back and forth; the
+    reference match alone takes 10-20 s); each pair is checked against the plate's known
+    motion (an offline run of 250 such pairs would take minutes)."""
     import numpy as np
 
     from stereo_dic.nodes import clouds
     from stereo_dic.synthetic.plate_stream import ping_pong
-    bag, pairs = tmp_path / "plate_2448x2048", 150
+    bag, pairs = tmp_path / "plate_2448x2048", 250
     motions = rigid_motions(20, step_m=(4e-5, 2e-5, 6e-5))
     order = ping_pong(20, pairs)
     write_plate_bag(bag, motions, width=2448, height=2048, rate_hz=RATE_HZ, order=order)
     with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5) as run:
-        run.play()
+        play_when_up(run)
         got, log = _run(run, pairs, 0.5)
     stamps = bag_stamps(pairs, RATE_HZ)
     after = [s for s in stamps if s >= got.reference_ns]
     delivered = [s for s in after if s in got.points]
     assert len(delivered) >= 10, log[-3000:]
+    # slow pairs are finished, not given up (a track or two may outrun the limit when the
+    # right camera starts and the load doubles)
+    assert log.count("s after the request; pair given up") <= 2, log[-3000:]
+    pace = next(v for k, v in got.diagnostics.items() if k.endswith("/stereo_node/pace"))
+    assert 0.03 <= float(pace["tracked_share"]) <= 1, pace  # a steady share, said
     # never stalled: pairs kept coming to the end of the stream
     assert max(delivered) >= after[-1] - 10 * 1e9 / RATE_HZ, (delivered, log[-3000:])
     stereo = next(v for k, v in got.diagnostics.items() if k.endswith("/stereo_node"))

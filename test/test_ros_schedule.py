@@ -243,7 +243,7 @@ def test_slow_pairs_are_finished_and_whole_pairs_dropped():
     assert max(_gaps(processed)[1:]) <= 2.5 + 0.2 + 1e-9  # steady: never a stall
     assert worst <= 3
     assert processed[-1].left_ns >= round(135 * 0.2 * NS)  # the newest pairs
-    assert 2.4 <= s.limit("right") / 3 <= 2.5
+    assert 2.4 <= s.limit("right") / 5 <= 2.5
     fixed, done, _, _ = simulate(150, 0.2, {"left": 2.5, "right": 2.4}, timeout_s=2.0)
     assert len(done) <= 2 and fixed.dropped["timeout"] > 10
 
@@ -254,7 +254,7 @@ def test_a_lost_track_costs_the_measured_limit_only():
     s, processed, _, _ = simulate(60, 0.1, {"left": 0.05, "right": 0.05},
                                   lose={("right", 20)}, timeout_s=0)
     assert s.dropped["timeout"] == 1
-    assert s.limit("right") == 2.0  # 3 x 0.05 s is below the floor
+    assert s.limit("right") == 2.0  # 5 x 0.05 s is below the floor
     assert len(processed) >= 60 - 1 - 22  # the 2 s wait drops at most its own pairs as busy
     assert processed[-1].left_ns == round(59 * 0.1 * NS)
 

@@ -149,8 +149,8 @@ def _pace_specs() -> list[ParamSpec]:
     return [
         ParamSpec("track_timeout_s", 0.0, "a requested track not received within this time "
                   "gives its pair up (the cameras are asked for the next one); 0 = measured: "
-                  "3 x the 90th percentile of the camera's last 20 request-to-track times, at "
-                  "least 2 s (docs/live.md)", 0.0, 600.0),
+                  "5 x the slowest of the camera's last 10 request-to-track times, at least "
+                  "2 s (docs/live.md)", 0.0, 600.0),
         ParamSpec("max_lag_s", 5.0, "pairs a camera has not started within this time of the "
                   "newest pair are dropped (how much of the stream the cameras catch up on "
                   "after the reference pair was set up)", 0.0, 600.0),
@@ -517,13 +517,15 @@ class StereoNode(DicNode):
         merged = self._tracks[side].add(stamp, arrays, grid)
         if merged is None:
             return  # incomplete
+        # a real track is timed (the time limits follow it), an at-once "not tracked" is not
+        now = None if merged.untracked else self._now()
         if not self.schedule.expects(side, stamp):
-            self.schedule.track(side, stamp, time.monotonic())  # late: timed, never used
+            self.schedule.track(side, stamp, now)  # late: timed, never used
             return
         if not self._belongs_to_reference(side, merged):
             return  # a tracker on an older reference
         self._received[(side, stamp)] = (msg.header, merged)
-        self._pair_done(self.schedule.track(side, stamp, self._now()))
+        self._pair_done(self.schedule.track(side, stamp, now))
         self._advance()
 
     def _check_rejoined(self, side: str, raw: int) -> None:
@@ -675,7 +677,7 @@ class StereoNode(DicNode):
         message = "no pairs tracked yet"
         if self._share is not None:
             done, arrived = self._share
-            share = done / arrived if arrived else 1.0
+            share = done / arrived
             values |= {"tracked_share": share, "pairs_tracked": done, "pairs_arrived": arrived}
             message = (f"{100 * share:.0f} % of the pairs tracked in the last "
                        f"{THROUGHPUT_WINDOW_S:g} s ({done} of {arrived})")
@@ -789,7 +791,7 @@ class StereoNode(DicNode):
         done_in, dropped_in = done - window[1], dropped - window[2]
         busy_in = self.schedule.dropped["busy"] - window[3]
         self._throughput_window = (now, done, dropped, self.schedule.dropped["busy"])
-        if self.phase == "tracking":
+        if self.phase == "tracking" and done_in + dropped_in:  # (a stream that stopped: kept)
             self._share = (done_in, done_in + dropped_in)
         if self.phase == "tracking" and busy_in > 0:
             share = done_in / max(done_in + busy_in, 1)

@@ -28,9 +28,10 @@ What is dropped, always whole pairs, and counted by cause:
   request, by the wall clock (``expire``) or by the stream's own stamps (the stream went on
   for longer; deterministic on a bag): a track lost on the way, a tracker restarted; the
   camera is asked for the next pair. The limit follows what the graph measures
-  (``timeout_s = 0``, the default): ``AUTO_FACTOR`` times the 90th percentile of the camera's
-  last ``TRACK_TIMES`` request-to-track times, at least ``AUTO_FLOOR_S``, and
-  ``reference_timeout_s`` until three are measured; so a slow pair (5 Mpx on a busy machine)
+  (``timeout_s = 0``, the default): ``AUTO_FACTOR`` times the slowest of the camera's last
+  ``TRACK_TIMES`` request-to-track times, at least ``AUTO_FLOOR_S``, and
+  ``reference_timeout_s`` until three are measured (answers that could not be tracked are
+  not timed: they come at once); so a slow pair (5 Mpx on a busy machine)
   is finished rather than given up, and only a track that is really lost costs the limit. A
   positive ``timeout_s`` is a fixed limit. A restarted tracker announces itself by tracking the
   reference frame again; its request in flight is then sent again at once (``rejoined``);
@@ -51,8 +52,8 @@ from stereo_dic.ros.sync import PairSynchronizer, Stamped
 SIDES = ("left", "right")
 NS_PER_S = 1_000_000_000
 CATCH_UP_CHECK_S = 2.0  # stream time over which catching up must gain on the arrivals
-TRACK_TIMES = 20  # request-to-track times kept per camera for the automatic limit
-AUTO_FACTOR = 3.0  # the automatic limit: this many times the 90th percentile of them
+TRACK_TIMES = 10  # request-to-track times kept per camera for the automatic limit
+AUTO_FACTOR = 5.0  # the automatic limit: this many times the slowest of them
 AUTO_FLOOR_S = 2.0  # ... and never less
 AUTO_STREAM_FACTOR = 4.0  # by the stream's stamps, the automatic limit is this much longer
 # (a bag played slower than real time runs its stamps ahead of the wall clock)
@@ -254,11 +255,12 @@ class PairScheduler:
         """How long a requested track of ``side`` may take (s): ``timeout_s``, or measured."""
         if self.timeout_s > 0:
             return self.timeout_s
-        times = sorted(self.track_times[side])
+        times = self.track_times[side]
         if len(times) < 3:
             return self.reference_timeout_s  # not measured yet: the first tracks after start
-        p90 = times[min(len(times) - 1, round(0.9 * (len(times) - 1)))]
-        return max(AUTO_FLOOR_S, AUTO_FACTOR * p90)
+        # the slowest, not a percentile: one slow track (a busier machine) is enough to
+        # raise the limit before the next pairs are thrown away
+        return max(AUTO_FLOOR_S, AUTO_FACTOR * max(times))
 
     def _stream_limit_ns(self, entry: _Entry, side: str) -> float:
         factor = AUTO_STREAM_FACTOR if self.timeout_s <= 0 and entry is not self._reference \
