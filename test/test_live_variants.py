@@ -145,7 +145,8 @@ def test_5_mpx_at_5_hz_degrades_by_dropping_whole_pairs(tmp_path, ros_env):
     stamps = bag_stamps(pairs, RATE_HZ)
     after = [s for s in stamps if s >= got.reference_ns]
     delivered = [s for s in after if s in got.points]
-    assert len(delivered) >= 10, log[-3000:]
+    said = {k: v for k, v in got.diagnostics.items() if k.endswith(("/stereo_node", "/pace"))}
+    assert len(delivered) >= 10, (said, log[-3000:])
     # slow pairs are finished, not given up (a track or two may outrun the limit when the
     # right camera starts and the load doubles)
     assert log.count("s after the request; pair given up") <= 2, log[-3000:]

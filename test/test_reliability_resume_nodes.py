@@ -155,3 +155,27 @@ def test_resume_through_a_params_file(frames, tmp_path):
     with OfflineGraph(graph.stereo_graph(), params_file=str(p)) as g:
         assert g.node("left_tracker").tracker is not None
         assert g.node("stereo_node").reference is not None
+
+
+def test_a_restarted_stereo_node_keeps_the_reference(frames, tmp_path):
+    """Only the stereo node restarts mid-test (its process killed and respawned, the trackers
+    running on): with its state folder it takes up the same reference and reference id, and
+    every later pair is what an uninterrupted run gives."""
+    straight = Graph(frames)
+    for k in range(N):
+        straight.pair(k)
+    straight.close()
+    g = Graph(frames, tmp_path / "state", resume=True)  # nothing saved yet: a fresh test
+    for k in range(CUT):
+        g.pair(k)
+    before = g.g.node("stereo_node").ledger.current
+    node = g.g.restart("stereo_node")
+    assert node.reference is not None and node.ledger.current == before
+    (status, _) = node.standing_statuses()
+    assert status.level == diagnostics.OK, status.message
+    for k in range(CUT, N):
+        g.pair(k)
+    g.close()
+    assert sorted(g.points) == [frames[k][0] for k in range(N)]
+    for stamp, msg in g.points.items():
+        _same(straight.points[stamp], msg)

@@ -619,6 +619,9 @@ class StereoNode(DicNode):
     def _start_matching(self, ref: Reference, grid: CameraGrid) -> None:
         if ref.grid is not None:  # another grid of the same pair: a left tracker restarted
             self.schedule.begin(ref.pair, time.monotonic(), ready=())  # with other settings
+            if self.ledger.current:
+                self.ledger.lost("the left tracker(s) announced another grid of the reference "
+                                 "pair (restarted with other settings?); it is matched again")
         ref.grid, ref.right_px, ref.valid = grid, None, None
         self.phase = "matching"
         self.schedule.set_ready("left", time.monotonic())
