@@ -162,6 +162,6 @@ def test_a_resumed_stereo_node_keeps_the_self_recalibration(bag, tmp_path):
     third = _Graph(frames, tmp_path / "state", resume=True)
     stereo = third.g.node("stereo_node")
     assert stereo.reference is None
-    (status,) = stereo.standing_statuses()
+    status = stereo.standing_statuses()[0]  # <node>/reference
     assert status.level == diagnostics.ERROR and "corrupt" in status.message
     third.g.close()

@@ -129,7 +129,7 @@ def test_resume_refuses_a_state_of_other_settings(frames, tmp_path):
     with OfflineGraph(_specs(tmp_path / "state", True)) as g:
         stereo = g.node("stereo_node")
         assert stereo.reference is None
-        (status,) = stereo.standing_statuses()
+        status = stereo.standing_statuses()[0]  # <node>/reference
         assert status.level == diagnostics.ERROR and "corrupt" in status.message
     assert st.has_reference_state(tmp_path / "state" / "stereo_node")  # kept for a look
 
