@@ -357,7 +357,9 @@ class StereoNode(DicNode):
         self._stamps = {side: StampGuard(side) for side in SIDES}
         self._maps = {side: StampMap() for side in SIDES}
         self.ledger = ReferenceLedger()
-        self._subscribers = dict.fromkeys(SIDES, 0)  # of the track requests, at the last tick
+        # of the track requests at the last tick (None: not looked yet; the trackers found at
+        # start are no news)
+        self._subscribers: dict[str, int | None] = dict.fromkeys(SIDES)
         self._last_progress = time.monotonic()
         self._missing_since, self._missing_reported = time.monotonic(), False
         self._throughput_window = (time.monotonic(), 0, 0, 0)
@@ -554,7 +556,8 @@ class StereoNode(DicNode):
             return
         for side in SIDES:
             count = self.outputs[topics.track_request(side)].get_subscription_count()
-            if count > self._subscribers[side] and self.phase == "tracking":
+            known = self._subscribers[side]
+            if known is not None and count > known and self.phase == "tracking":
                 self._ask_again(side, "subscribed (a tracker started)")
             self._subscribers[side] = count
 
