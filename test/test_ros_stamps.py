@@ -42,6 +42,17 @@ def test_one_stray_stamp_is_refused_and_counted(stray, reason, live):
     assert g.refused == {reason: 1} and g.resyncs == 0
 
 
+def test_a_stray_first_image_does_not_set_the_clock():
+    """The very first image is the stray (10^9 s away): the stream that follows is taken as it
+    is, without an offset, once it is clear it goes on."""
+    g = StampGuard("left")
+    assert g.check(10**18).accepted  # nothing to judge it against yet
+    verdicts = _stream(g, [NS + k * PERIOD for k in range(6)])
+    assert [v.accepted for v in verdicts] == [False, False, True, True, True, True]
+    assert [v.stamp_ns for v in verdicts[2:]] == [NS + k * PERIOD for k in range(2, 6)]
+    assert g.offset_ns == 0 and g.resyncs == 0
+
+
 def test_a_forward_gap_the_wall_clock_explains_is_no_stray():
     """Live: the camera paused for a minute (no trigger), then went on."""
     g = StampGuard("left")

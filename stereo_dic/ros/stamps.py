@@ -119,6 +119,9 @@ class StampGuard:
         self._candidates.append((raw_ns, arrival_s))
         if len(self._candidates) < self.confirm:
             return self._refuse("far", raw_ns + self.offset_ns)
+        if len(self.history) < self.confirm:  # what came before was the stray (the first
+            self.history.clear()  # image of the stream): this clock is the stream's, as it is
+            return self._accept(raw_ns + self.offset_ns, arrival_s)
         target = self._resync_target(arrival_s, partner)
         self.offset_ns = target - raw_ns
         self.resyncs += 1
