@@ -27,7 +27,7 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 RATE_HZ, PLAY_RATE, PAIRS = 10.0, 0.5, 100
 HOUR_NS = 3600 * 10**9
 LEFT, RIGHT = "/stereo/left/image_raw", "/stereo/right/image_raw"
-KEPT_SHARE = 0.6
+SHARE_SLACK = 0.15
 
 
 @pytest.fixture(scope="module")
@@ -92,12 +92,11 @@ def _live(played: Path, tmp_path: Path, env, *, during=None):
 
 def _kept_pace(got, before: list[int], after: list[int], log: str) -> list[int]:
     """The pairs of ``after`` that came out; asserts the event cost no more than a few pairs:
-    the share delivered after it at least ``KEPT_SHARE`` (all or nearly all on an idle
-    machine; 0.74-0.83 was seen with a load of 10 from other jobs on the 2 cores) and not
-    far below the share before it."""
+    the share delivered after it is that before it, less ``SHARE_SLACK`` (the share itself is
+    what the machine allows: all pairs when idle; 0.2-0.3 was seen here with a load of 10
+    from other jobs on the 2 cores, before and after alike)."""
     share = [sum(s in got.points for s in stamps) / len(stamps) for stamps in (before, after)]
-    assert share[1] >= KEPT_SHARE and share[1] >= share[0] - 0.3, \
-        f"{share} delivered before/after\n{log[-3000:]}"
+    assert share[1] >= share[0] - SHARE_SLACK, f"{share} delivered before/after\n{log[-3000:]}"
     return [s for s in after if s in got.points]
 
 
