@@ -90,7 +90,7 @@ def test_a_tracker_killed_mid_stream_is_restarted_and_rejoins(bag, tmp_path, ros
 
     with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5) as run:
         _record_tracks(run, "right", right_tracks)
-        run.play()
+        play_when_up(run)  # the kill, not the start, is under test
         got, log = _run(run, 100, 0.5, during=kill_when_due)
     assert killed_at, log[-3000:]
     assert "right_tracker exited" in log and "starting it again" in log, log[-3000:]
