@@ -113,3 +113,29 @@ def test_ctrl_c_while_the_nodes_start(tmp_path, ros_env, after_s):
 def test_sigterm_to_the_runner_stops_the_graph(tmp_path, ros_env):
     _run_and_stop(tmp_path, ros_env, ("--processes",), STEREO, sig=signal.SIGTERM,
                   group=False)
+
+
+@pytest.mark.parametrize("processes", [True, False], ids=["processes", "composed"])
+def test_ctrl_c_mid_stream_stops_cleanly(tmp_path, ros_env, processes):
+    """Ctrl-C while pairs are being tracked and triangulated (work in flight on every node's
+    worker thread): the same clean stop."""
+    from live_harness import LiveRun, play_when_up
+
+    from stereo_dic.synthetic.plate_stream import rigid_motions, write_plate_bag
+    bag = tmp_path / "plate"
+    write_plate_bag(bag, rigid_motions(20), width=1024, height=768, rate_hz=10.0)
+    with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5, processes=processes,
+                 play_args=("--loop",)) as run:
+        play_when_up(run)
+        run.watcher.spin(60.0, until=lambda: len(run.watcher.got.points) >= 3)
+        assert len(run.watcher.got.points) >= 3, run.log()[-3000:]
+        pids = _descendants(run.graph.pid) | {run.graph.pid}
+        t0 = time.monotonic()
+        status = run.stop_graph()
+        while any(_alive(p) for p in pids) and time.monotonic() - t0 < 30:
+            time.sleep(0.05)
+        took = time.monotonic() - t0
+        text = run.log()
+    assert not [p for p in pids if _alive(p)] and took < STOP_WITHIN_S, (took, text[-3000:])
+    assert status == 0 and "Traceback" not in text, text[-3000:]
+    assert "starting it again" not in text, text[-3000:]
