@@ -268,15 +268,3 @@ def test_the_limit_follows_tracks_that_become_slower():
     late = [p for p in processed if p.left_ns > 10 * NS]
     assert s.dropped["timeout"] <= 6
     assert len(late) >= 3 and s.limit("left") >= 3 * 3.0
-
-
-def test_a_left_camera_that_cannot_gain_does_not_work_off_a_lost_backlog():
-    """5 Mpx: the reference match takes 18 s and each track 2.5 s. The left camera alone
-    cannot gain on the stream, so it does not track the backlog oldest first (every pair of it
-    would fall out of max_lag_s): it tracks the newest, and once the right camera is ready the
-    pair the left just did is finished at once."""
-    s, processed, asked, worst = simulate(250, 0.2, {"left": 2.5, "right": 2.5}, timeout_s=0,
-                                          right_ready_at=18.0)
-    assert s.dropped["lag"] <= 5 and s.dropped["timeout"] == 0 and worst <= 3
-    assert processed[1].left_ns >= round(17 * NS)  # the first pair after the match: recent
-    assert len(processed) >= 14

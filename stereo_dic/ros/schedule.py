@@ -12,9 +12,8 @@ Two regimes:
   up (the left grid, then the stereo match: seconds) wait, and each camera, once its trackers
   are ready, is asked for them oldest first, so the start of a test is not lost. It ends when
   the backlog is worked off, or as soon as it is clear that the graph cannot catch up: over
-  ``CATCH_UP_CHECK_S`` of stream a ready camera tracked fewer pairs than arrived (checked while
-  only the left one is ready too: at 5 Mpx it would spend the reference match on a backlog
-  that is dropped anyway), or pairs fall out of ``max_lag_s``.
+  ``CATCH_UP_CHECK_S`` of stream with both cameras ready one of them tracked fewer pairs than
+  arrived, or pairs fall out of ``max_lag_s``.
 - **Live**: a free camera is first asked for a pair the other camera has started, else for
   the newest pair, but never more than one pair ahead of the other camera. Both cameras thus
   track the same, newest pairs, and latency stays bounded when the graph is too slow.
@@ -294,16 +293,11 @@ class PairScheduler:
         self._newest_ns = max(self._newest_ns, pair.left_ns)
         if not self.active:
             return
-        if self.catching_up and any(self.ready.values()):
-            # with one camera ready as well (the left ones while the reference pair is
-            # matched): a camera that alone cannot gain on the stream will not with the other
-            # one, and the backlog it would work through is lost anyway (max_lag_s)
+        if self.catching_up and all(self.ready.values()):
             self._check_catching_up(pair.left_ns)
-        if not self.catching_up and (self._behind() or not all(self.ready.values())):
-            # never started, and a newer pair is here (with a camera not ready yet, live: it
-            # will start from the newest)
+        if not self.catching_up and self._behind():
             for entry in [e for e in self.backlog if not e.asked]:
-                self._drop(entry, "busy")
+                self._drop(entry, "busy")  # never started, and a newer pair is here
         for side in SIDES:
             entry = self.in_flight[side]
             if entry is not None and self.ready[side] and side in entry.asked_at_ns and \
@@ -319,7 +313,7 @@ class PairScheduler:
         self.backlog.append(_Entry(pair))
 
     def _check_catching_up(self, newest_ns: int) -> None:
-        """Every ``CATCH_UP_CHECK_S`` of stream with a camera ready: each ready camera tracked
+        """Every ``CATCH_UP_CHECK_S`` of stream with both cameras ready: each camera tracked
         more pairs than arrived, or the graph cannot catch up."""
         self._window_arrived += 1
         if newest_ns - self._window_start_ns < CATCH_UP_CHECK_S * NS_PER_S:
