@@ -5,8 +5,6 @@ compared with `stereo-dic process` of the same bag from the live reference pair 
 test_live.py for the assertions' meaning)."""
 from __future__ import annotations
 
-import os
-import signal
 import time
 
 import pytest
@@ -14,7 +12,10 @@ from live_harness import (
     LiveRun,
     bag_stamps,
     compare,
+    kill_node_when,
     offline_from,
+    play_through,
+    play_when_up,
 )
 
 from stereo_dic.synthetic.plate_stream import rigid_motions, write_plate_bag
@@ -31,16 +32,7 @@ def bag(tmp_path_factory):
 
 
 def _run(run: LiveRun, pairs: int, rate: float, *, during=None):
-    deadline = time.monotonic() + pairs / (RATE_HZ * rate) + 90
-    while run.player.poll() is None and time.monotonic() < deadline:
-        run.watcher.spin(0.2)
-        if during is not None:
-            during(run)
-    run.watcher.spin(6.0)
-    log = run.log()
-    assert run.player.poll() == 0, log[-3000:]
-    assert run.watcher.got.reference_ns is not None, log[-3000:]
-    return run.watcher.got, log
+    return play_through(run, pairs / (RATE_HZ * rate), during=during)
 
 
 def _nearly_all_as_offline(bag, got, log, tmp_path, pairs, *options):
@@ -85,18 +77,6 @@ def test_tiles_as_separate_processes(bag, tmp_path, ros_env):
     _nearly_all_as_offline(bag, got, log, tmp_path, 100, "--tiles", "2")
 
 
-def _node_pid(run: LiveRun, name: str) -> int | None:
-    children = f"/proc/{run.graph.pid}/task/{run.graph.pid}/children"
-    for pid in open(children).read().split():
-        try:
-            cmd = open(f"/proc/{pid}/cmdline", "rb").read().split(b"\0")
-        except OSError:
-            continue
-        if f"__node:={name}".encode() in cmd:
-            return int(pid)
-    return None
-
-
 def test_a_tracker_killed_mid_stream_is_restarted_and_rejoins(bag, tmp_path, ros_env):
     """SIGKILL (no clean-up) of the right tracker 20 pairs into the stream: `stereo-dic run`
     starts it again, it takes up the current reference from the latched topics by itself
@@ -105,17 +85,12 @@ def test_a_tracker_killed_mid_stream_is_restarted_and_rejoins(bag, tmp_path, ros
     killed_at: list[float] = []
 
     def kill_when_due(run):
-        got = run.watcher.got
-        if killed_at or got.reference_ns is None or len(got.points) < 20:
-            return
-        pid = _node_pid(run, "right_tracker")
-        if pid is not None:
-            os.kill(pid, signal.SIGKILL)
+        if not killed_at and kill_node_when(run, "right_tracker", 20):
             killed_at.append(time.monotonic())
 
     with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5) as run:
         _record_tracks(run, "right", right_tracks)
-        run.play()
+        play_when_up(run)  # the kill, not the start, is under test
         got, log = _run(run, 100, 0.5, during=kill_when_due)
     assert killed_at, log[-3000:]
     assert "right_tracker exited" in log and "starting it again" in log, log[-3000:]
@@ -150,25 +125,33 @@ def _record_tracks(run: LiveRun, camera: str, into: list[tuple[float, int]]) -> 
 
 
 def test_5_mpx_at_5_hz_degrades_by_dropping_whole_pairs(tmp_path, ros_env):
-    """2448 x 2048 at 5 Hz is more than this 2-core machine tracks: the graph drops whole pairs
-    (counted), publishes complete and accurate ones, and never stalls. 30 s of stream (20
-    renderings played back and forth); each pair is checked against the plate's known motion
-    (an offline run of 150 such pairs would take minutes)."""
+    """2448 x 2048 at 5 Hz is more than this 2-core machine tracks: the graph finishes every
+    pair it asks for (the time limits follow the measured track times), drops the others
+    whole (counted), delivers a steady share, says which on /diagnostics, and never stalls.
+    50 s of stream after the nodes are up (20 renderings played back and forth; the
+    reference match alone takes 10-20 s); each pair is checked against the plate's known
+    motion (an offline run of 250 such pairs would take minutes)."""
     import numpy as np
 
     from stereo_dic.nodes import clouds
     from stereo_dic.synthetic.plate_stream import ping_pong
-    bag, pairs = tmp_path / "plate_2448x2048", 150
+    bag, pairs = tmp_path / "plate_2448x2048", 250
     motions = rigid_motions(20, step_m=(4e-5, 2e-5, 6e-5))
     order = ping_pong(20, pairs)
     write_plate_bag(bag, motions, width=2448, height=2048, rate_hz=RATE_HZ, order=order)
     with LiveRun(bag, tmp_path / "live.log", ros_env, rate=0.5) as run:
-        run.play()
+        play_when_up(run)
         got, log = _run(run, pairs, 0.5)
     stamps = bag_stamps(pairs, RATE_HZ)
     after = [s for s in stamps if s >= got.reference_ns]
     delivered = [s for s in after if s in got.points]
-    assert len(delivered) >= 10, log[-3000:]
+    said = {k: v for k, v in got.diagnostics.items() if k.endswith(("/stereo_node", "/pace"))}
+    assert len(delivered) >= 10, (said, log[-3000:])
+    # slow pairs are finished, not given up (a track or two may outrun the limit when the
+    # right camera starts and the load doubles)
+    assert log.count("s after the request; pair given up") <= 2, log[-3000:]
+    pace = next(v for k, v in got.diagnostics.items() if k.endswith("/stereo_node/pace"))
+    assert 0.03 <= float(pace["tracked_share"]) <= 1, pace  # a steady share, said
     # never stalled: pairs kept coming to the end of the stream
     assert max(delivered) >= after[-1] - 10 * 1e9 / RATE_HZ, (delivered, log[-3000:])
     stereo = next(v for k, v in got.diagnostics.items() if k.endswith("/stereo_node"))

@@ -191,10 +191,15 @@ class DicNode(Node):
         self.get_logger().warning(text)
 
     # ---------------------------------------------------------------- diagnostics
+    def standing_statuses(self) -> list:
+        """Statuses sent with every health message (e.g. which reference is in use)."""
+        return []
+
     def publish_health(self, extra: list | None = None, stamp=None) -> None:
         if stamp is None:
             stamp = self.get_clock().now().to_msg()
-        msg = diagnostics.array(stamp, [self.health.to_status(), *(extra or [])])
+        msg = diagnostics.array(stamp, [self.health.to_status(), *self.standing_statuses(),
+                                        *(extra or [])])
         if self.bus is not None:
             self.bus.publish(DIAGNOSTICS_TOPIC, msg, self)
         else:
@@ -225,11 +230,3 @@ def latency_s(node: Node, stamp, processing_s: float) -> float:
     processing time (a bag's stamps are not wall-clock time)."""
     age = stamp_age_s(node, stamp)
     return age if age == age else processing_s
-
-
-def ignore_interrupts() -> None:
-    """From here on SIGINT is ignored (SIGTERM still ends the process)."""
-    import signal
-    import threading
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -9,37 +9,44 @@ from __future__ import annotations
 
 import sys
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
-
-from stereo_dic.nodes.catalog import warn_unknown_parameters
-from stereo_dic.nodes.common import ignore_interrupts
-from stereo_dic.nodes.graph import NODE_CLASSES
-from stereo_dic.ros.dds import use_large_image_transport
+from stereo_dic.nodes.stopping import StopRequest  # light: before the heavy imports
 
 
 def spin(kind: str, args: list[str] | None = None) -> None:
-    """Run one node of ``kind`` (tracker, stereo, strain, calibration, recorder) until it is
-    stopped."""
-    use_large_image_transport()  # before rclpy starts DDS
-    if kind == "recorder":
-        lower_priority()
-    rclpy.init(args=args)
+    """Run one node of ``kind`` (tracker, stereo, strain, calibration, gauges, gauges_fast,
+    recorder) until it is stopped (SIGINT, SIGTERM: a clean exit with status 0, no traceback,
+    even while it starts)."""
+    stop = StopRequest()
     node = None
-    if kind == "gauges_fast":
-        from stereo_dic.nodes.gauges_fast_node import own_process_settings
-        own_process_settings()
+    rclpy = None
     try:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+
+        from stereo_dic.nodes.catalog import warn_unknown_parameters
+        from stereo_dic.nodes.graph import NODE_CLASSES
+        from stereo_dic.ros.dds import use_large_image_transport
+        use_large_image_transport()  # before rclpy starts DDS
+        if kind == "recorder":
+            lower_priority()
+        elif kind == "gauges_fast":
+            from stereo_dic.nodes.gauges_fast_node import own_process_settings
+            own_process_settings()
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         node = NODE_CLASSES[kind]()
         warn_unknown_parameters(node)
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        stop.spin(executor)
+    except KeyboardInterrupt:
+        pass  # stopped while it started
     finally:
-        ignore_interrupts()  # a second Ctrl-C (or the runner's SIGINT) must not cut clean-up
+        stop.stopping()
         if node is not None:
             node.destroy_node()
-        rclpy.try_shutdown()
+        if rclpy is not None:
+            rclpy.try_shutdown()
 
 
 def tracker_node() -> None:

@@ -52,7 +52,9 @@ def _saved_state(node):
         st.clear_state(folder)
         return folder, None
     if not st.has_reference_state(folder):
-        return folder, None  # resume of a test that has no reference yet: a fresh start
+        node.get_logger().info(f"no saved reference state in {folder} (a new test): the "
+                               "reference is taken afresh")
+        return folder, None
     return folder, st.load_reference_state(folder)
 
 

@@ -21,10 +21,13 @@ The stereo node is the one node that sees both cameras, so it decides (docs/live
    with one DiagnosticArray per pair on ``/diagnostics`` (valid fraction, epipolar RMS, the
    rig-health warnings).
 
-Every wait has a time limit: a requested track that does not come within ``track_timeout_s``
-gives the pair up (the cameras get the next one); a reference pair the left tracker(s) have not
-answered within ``wait_timeout_s`` is replaced by the newest pair; stamps that jump back (a
-camera restarted, a bag replayed) start a new reference. Each is a WARN on ``/diagnostics``.
+Every wait has a time limit: a requested track that does not come within its limit (measured
+from the tracks' own times, or ``track_timeout_s``) gives the pair up (the cameras get the next
+one); a reference pair the left tracker(s) have not answered within ``wait_timeout_s`` is
+replaced by the newest pair. Each is a WARN on ``/diagnostics``. Stamps that go back are a
+clock event, not a new test (``ros/stamps.py``): strays are refused and counted, a restarted
+camera clock is re-synchronised. The reference in use is ``dic/reference_id`` (latched) and
+the ``reference_id`` of every pair's status; a reference that cannot be kept is an ERROR.
 ``~/reset_reference`` takes a new reference pair.
 
 ``left/dic/overlay3d`` (rgb8, rate-limited, ``overlay.*``): the left image with the points
@@ -39,7 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from geometry_msgs.msg import TransformStamped
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
-from std_msgs.msg import Header
+from std_msgs.msg import Header, String
 from std_srvs.srv import Trigger
 
 from stereo_dic.core.stereo.camera import (
@@ -72,13 +75,16 @@ from stereo_dic.ros.image import (
     ns_to_stamp,
     stamp_to_ns,
 )
+from stereo_dic.ros.reference_id import ERROR as REFERENCE_ERROR
+from stereo_dic.ros.reference_id import OK as REFERENCE_OK
+from stereo_dic.ros.reference_id import ReferenceLedger, reference_id
 from stereo_dic.ros.schedule import SIDES, Pair, PairScheduler
+from stereo_dic.ros.stamps import REASONS, StampGuard, StampMap
 from stereo_dic.ros.sync import AUTO_SLOP, STALE_TIMEOUT_S, SYNC_SLOP_TEXT, StaleWatch
 from stereo_dic.ros.transform import transform_stamped
 
 MAX_PENDING_STAMPS = 30  # incomplete tile sets kept per camera before the oldest is dropped
 KEPT_IMAGES = 8  # newest images per camera kept for image statistics and overlays
-STAMP_JUMP_NS = 1_000_000_000  # stamps this far back: the stream started again
 TICK_S = 0.1
 THROUGHPUT_WINDOW_S = 10.0  # how often a graph that cannot keep up says so
 TRIANGULATE = "triangulating a pair"  # the worker job of each pair
@@ -143,8 +149,10 @@ def _health_specs() -> list[ParamSpec]:
 def _pace_specs() -> list[ParamSpec]:
     """How the node paces the graph and how long it waits (docs/live.md)."""
     return [
-        ParamSpec("track_timeout_s", 2.0, "a requested track not received within this time "
-                  "gives its pair up (the cameras are asked for the next one)", 0.05, 600.0),
+        ParamSpec("track_timeout_s", 0.0, "a requested track not received within this time "
+                  "gives its pair up (the cameras are asked for the next one); 0 = measured: "
+                  "5 x the slowest of the camera's last 10 request-to-track times, at least "
+                  "2 s (docs/live.md)", 0.0, 600.0),
         ParamSpec("max_lag_s", 5.0, "pairs a camera has not started within this time of the "
                   "newest pair are dropped (how much of the stream the cameras catch up on "
                   "after the reference pair was set up)", 0.0, 600.0),
@@ -229,6 +237,10 @@ class Reference:
     def left_px(self) -> np.ndarray:
         return self.grid.px
 
+    def raw_stamp(self, side: str) -> int:
+        """The camera's own stamp of its reference image (what its tracker calls it)."""
+        return stamp_to_ns((self.left_msg if side == "left" else self.right_msg).header.stamp)
+
 
 @dataclass(frozen=True)
 class Seeds:
@@ -236,6 +248,7 @@ class Seeds:
 
     right_px: np.ndarray
     valid: np.ndarray
+    reference_id: str = ""
 
 
 @dataclass
@@ -255,6 +268,7 @@ class Session:
     applied_motion: object = None  # the monitor's CameraMotion last corrected for
     recalibrated: str = ""  # "<camera> <angle> deg" once the extrinsics were corrected
     saved: object = None  # the core.state.ReferenceState kept in state_dir (None: not kept)
+    reference_id: str = ""  # ros.reference_id.reference_id of this reference
 
 
 @dataclass(frozen=True)
@@ -340,10 +354,18 @@ class StereoNode(DicNode):
         self._tracks = {side: _TileMerger(tile_count) for side in SIDES}
         self._received: dict[tuple[str, int], tuple[Header, CameraGrid]] = {}
         self._first_seen: dict[int, float] = {}
-        self._last_stamp: dict[str, int] = {}
+        # each camera's stamps checked (strays refused, a restarted clock re-synchronised)
+        # and mapped between the stream's clock and the camera's own (ros/stamps.py)
+        self._stamps = {side: StampGuard(side) for side in SIDES}
+        self._maps = {side: StampMap() for side in SIDES}
+        self.ledger = ReferenceLedger()
+        # of the track requests at the last tick (None: not looked yet; the trackers found at
+        # start are no news)
+        self._subscribers: dict[str, int | None] = dict.fromkeys(SIDES)
         self._last_progress = time.monotonic()
         self._missing_since, self._missing_reported = time.monotonic(), False
-        self._throughput_window = (time.monotonic(), 0, 0)
+        self._throughput_window = (time.monotonic(), 0, 0, 0)
+        self._share: tuple[int, int] | None = None  # pairs (tracked, arrived) in the last window
         self.last_pair_report: dict | None = None
         self._watch = StaleWatch(SIDES, timeout_s=STALE_TIMEOUT_S)
         # Live, both cameras may stop at once: then no stamp lags another, so the health timer
@@ -370,14 +392,31 @@ class StereoNode(DicNode):
         self.add_output(topics.REL_SEEDS, PointCloud2, LATCHED_QOS)
         self.add_output(topics.REL_POINTS, PointCloud2, RESULT_QOS)
         self.add_output(topics.REL_SPECIMEN_TRANSFORM, TransformStamped, LATCHED_QOS)
+        self.add_output(topics.REL_REFERENCE_ID, String, LATCHED_QOS)
         self._tf_static = _static_broadcaster(self)
         self.overlay = overlays.PointsOverlay(self, "left/dic/overlay3d")
         self.create_service(Trigger, "~/reset_reference", self.on_reset_reference)
         self._tick_timer = self.create_timer(TICK_S, self.guard(self._tick, "timer"))
-        saved = resume.load_stereo_reference(self, self.rig)  # state_dir + resume
+        saved, corrections = self._load_saved()  # state_dir + resume
         if saved is not None:
-            self.resume(saved, resume.load_stereo_corrections(self, saved))
+            self.resume(saved, corrections)
         self._show_state()
+
+    def _load_saved(self):
+        """The saved reference and its corrections to resume, or (None, []): none saved
+        (a new test, INFO), or one that cannot be used (the test's reference is lost: ERROR,
+        and a new reference is taken)."""
+        try:
+            saved = resume.load_stereo_reference(self, self.rig)
+            return saved, (resume.load_stereo_corrections(self, saved) if saved else [])
+        except InputError as exc:
+            self.ledger.lost(f"the saved state cannot be used: {exc}")
+            self.get_logger().error(f"{self.ledger.message()}")
+            return None, []
+
+    def _now(self) -> float | None:
+        """Wall-clock time live (the tracks are timed), None offline (nothing is late)."""
+        return time.monotonic() if self.bus is None else None
 
     def _new_schedule(self) -> PairScheduler:
         p = self.params
@@ -426,12 +465,9 @@ class StereoNode(DicNode):
         check_image(msg)  # refuse a bad image now, not when it is needed
         if self.rig is not None:  # nor one that does not fit the calibration: it never pairs
             check_image_size(side, msg.width, msg.height, getattr(self.rig, side))
-        stamp = stamp_to_ns(msg.header.stamp)
-        last = self._last_stamp.get(side)
-        if last is not None and stamp < last - STAMP_JUMP_NS:
-            self._restart_stream(side, last, stamp)
-            last = None
-        self._last_stamp[side] = stamp if last is None else max(stamp, last)
+        stamp = self._stream_stamp(side, stamp_to_ns(msg.header.stamp))
+        if stamp is None:
+            return
         self._watch.seen(side, stamp)
         self._arrivals.seen(side, time.monotonic_ns())
         stale = self._watch.stale()  # a camera that stopped: warn (cleared by the next pair)
@@ -453,6 +489,30 @@ class StereoNode(DicNode):
         if reason:
             self.health.warnings = [reason]
             self.get_logger().warning(reason, throttle_duration_sec=5.0)
+
+    def _stream_stamp(self, side: str, raw: int) -> int | None:
+        """An image's stamp on the stream's clock, or None when it is refused (a stray stamp:
+        counted, never a new test; a camera whose clock restarted is re-synchronised)."""
+        other = SIDES[1 - SIDES.index(side)]
+        verdict = self._stamps[side].check(raw, time.monotonic() if self.bus is None else None,
+                                           partner=self._stamps[other])
+        if not verdict.accepted:
+            self.get_logger().warning(
+                f"{side} image stamped {raw} refused ({REASONS[verdict.reason]}; the stream is "
+                f"at {self._stamps[side].last_ns}); counted, the test goes on",
+                throttle_duration_sec=5.0)
+            return None
+        if verdict.resynced:
+            self.notice(f"{side} camera clock restarted (its stamps jumped by "
+                        f"{(verdict.stamp_ns - raw) / 1e9:.3f} s and went on): re-synchronised, "
+                        "the reference is kept")
+        self._maps[side].add(verdict.stamp_ns, raw)
+        return verdict.stamp_ns
+
+    def _request(self, side: str, pair: Pair) -> None:
+        """Ask ``side``'s trackers for their image of ``pair`` (by the camera's own stamp)."""
+        raw = self._maps[side].raw(pair.stamp(side))
+        self.emit(topics.track_request(side), Header(stamp=ns_to_stamp(raw)))
 
     def on_camera_info(self, side: str, msg: CameraInfo) -> None:
         if self.params["calibration_dir"]:
@@ -487,44 +547,69 @@ class StereoNode(DicNode):
     def on_left_reference(self, msg: PointCloud2) -> None:
         """The left tracker(s)' grid of a reference image (one cloud per tile)."""
         arrays, grid = clouds.read(msg, clouds.SEED_FIELDS)
-        stamp = stamp_to_ns(msg.header.stamp)
+        stamp = stamp_to_ns(msg.header.stamp)  # the left camera's own
         merged = self._grid_tiles.add(stamp, arrays, grid)
         ref = self.reference
-        if merged is None or ref is None or stamp != ref.pair.left_ns:
+        if merged is None or ref is None or stamp != ref.raw_stamp("left"):
             return  # not complete, or the grid of an older reference
         if ref.grid is not None and _same_grid(ref.grid, merged):
             return  # the grid in use, announced again (a left tracker restarted)
         self._start_matching(ref, merged)
 
     def on_track(self, side: str, msg: PointCloud2) -> None:
-        stamp = stamp_to_ns(msg.header.stamp)
+        raw = stamp_to_ns(msg.header.stamp)  # the camera's own stamp
         arrays, grid = clouds.read(msg, clouds.TRACK_FIELDS)
-        self._check_rejoined(side, stamp)
+        self._check_rejoined(side, raw)
+        stamp = self._maps[side].stream(raw)
         merged = self._tracks[side].add(stamp, arrays, grid)
-        if merged is None or not self.schedule.expects(side, stamp) or \
-                not self._belongs_to_reference(side, merged):
-            return  # incomplete, not asked for (late, or a tracker on an older reference)
+        if merged is None:
+            return  # incomplete
+        # a real track is timed (the time limits follow it), an at-once "not tracked" is not
+        now = None if merged.untracked else self._now()
+        if not self.schedule.expects(side, stamp):
+            self.schedule.track(side, stamp, now)  # late: timed, never used
+            return
+        if not self._belongs_to_reference(side, merged):
+            return  # a tracker on an older reference
         self._received[(side, stamp)] = (msg.header, merged)
-        self._pair_done(self.schedule.track(side, stamp))
+        self._pair_done(self.schedule.track(side, stamp, now))
         self._advance()
 
-    def _check_rejoined(self, side: str, stamp: int) -> None:
+    def _check_rejoined(self, side: str, raw: int) -> None:
         """A track of the reference frame that was not asked for: a tracker (or tile) of
         ``side`` restarted and took up the reference; ask it again for the pair in flight,
         whose request it may have missed while it started."""
         ref = self.reference
-        if self.phase != "tracking" or ref is None or stamp != ref.pair.stamp(side) or \
-                self.schedule.expects(side, stamp):
+        if self.phase != "tracking" or ref is None or raw != ref.raw_stamp(side) or \
+                self.schedule.expects(side, ref.pair.stamp(side)):
             return
+        self._ask_again(side, "took up the reference again")
+
+    def _ask_again(self, side: str, why: str) -> None:
         pair = self.schedule.rejoined(side, time.monotonic())
         if pair is not None:
-            self.get_logger().info(f"{side} tracker took up the reference again; pair "
-                                   f"{pair.left_ns} asked for again")
-            self.emit(topics.track_request(side), Header(stamp=ns_to_stamp(pair.stamp(side))))
+            self.get_logger().info(f"{side} tracker {why}; pair {pair.left_ns} asked for "
+                                   "again")
+            self._request(side, pair)
+
+    def _check_new_trackers(self) -> None:
+        """Live: a camera with more track-request subscribers than at the last tick has a
+        tracker that (re)started or resumed; the request in flight may have been sent while
+        it was down, so it is sent again at once (a resumed tracker does not track the
+        reference frame, so this is how it announces itself)."""
+        if self.bus is not None:
+            return
+        for side in SIDES:
+            count = self.outputs[topics.track_request(side)].get_subscription_count()
+            known = self._subscribers[side]
+            if known is not None and count > known and self.phase == "tracking":
+                self._ask_again(side, "subscribed (a tracker started)")
+            self._subscribers[side] = count
 
     def on_reset_reference(self, request, response):
         """A new reference pair: the next complete image pair."""
-        self._new_reference("a new reference pair was asked for (~/reset_reference)")
+        self._new_reference("a new reference pair was asked for (~/reset_reference)",
+                            operator=True)
         response.success = True
         response.message = "the next complete image pair becomes the reference"
         return response
@@ -542,8 +627,7 @@ class StereoNode(DicNode):
             # images (and are dropped as such), not as finished tracks
             if self.worker.busy(TRIANGULATE) < 2:
                 for side, pair in self.schedule.requests(time.monotonic()):
-                    self.emit(topics.track_request(side),
-                              Header(stamp=ns_to_stamp(pair.stamp(side))))
+                    self._request(side, pair)
         self._show_state()
 
     def _trackers_missing(self) -> list[str]:
@@ -583,6 +667,9 @@ class StereoNode(DicNode):
     def _start_matching(self, ref: Reference, grid: CameraGrid) -> None:
         if ref.grid is not None:  # another grid of the same pair: a left tracker restarted
             self.schedule.begin(ref.pair, time.monotonic(), ready=())  # with other settings
+            if self.ledger.current:
+                self.ledger.lost("the left tracker(s) announced another grid of the reference "
+                                 "pair (restarted with other settings?); it is matched again")
         ref.grid, ref.right_px, ref.valid = grid, None, None
         self.phase = "matching"
         self.schedule.set_ready("left", time.monotonic())
@@ -603,6 +690,7 @@ class StereoNode(DicNode):
             return  # a newer reference was chosen meanwhile
         ref.right_px, ref.valid = seeds.right_px, seeds.valid
         self.phase = "tracking"
+        self._adopt_reference(seeds.reference_id, ref.left_msg.header.stamp)
         self._last_progress = time.monotonic()
         self.emit(topics.REL_SEEDS, clouds.make(
             ref.right_msg.header.stamp, _frame(ref.right_msg, "right"), ref.grid.grid_shape,
@@ -610,6 +698,46 @@ class StereoNode(DicNode):
         self._announce_reference(ref.left_msg.header.stamp)
         self.schedule.set_ready("right", time.monotonic())
         self._advance()
+
+    def _adopt_reference(self, new_id: str, stamp) -> None:
+        """The outputs belong to reference ``new_id`` from now on: latched on
+        dic/reference_id (live; offline the pairs' statuses carry it, and the results bag
+        keeps messages with a header), and on /diagnostics at once when it is a change (ERROR,
+        or WARN for the operator's reset)."""
+        if self.bus is None:
+            self.emit(topics.REL_REFERENCE_ID, String(data=new_id))
+        if self.ledger.adopt(new_id):
+            log = (self.get_logger().error if self.ledger.level == REFERENCE_ERROR
+                   else self.get_logger().warning)
+            log(self.ledger.message())
+            self.publish_health(stamp=stamp)
+
+    def standing_statuses(self) -> list:
+        """``<node>/reference``: the reference in use, and how it changed."""
+        level = {REFERENCE_OK: diagnostics.OK, REFERENCE_ERROR: diagnostics.ERROR}.get(
+            self.ledger.level, diagnostics.WARN)
+        resyncs = {f"{side}_clock_resyncs": self._stamps[side].resyncs for side in SIDES}
+        return [diagnostics.status(f"{self.health.name}/reference", level,
+                                   self.ledger.message(), {**self.ledger.values(), **resyncs}),
+                self._pace_status()]
+
+    def _pace_status(self):
+        """``<node>/pace``: the share of the pairs tracked over the last window (the others
+        dropped whole), and each camera's measured track time and time limit."""
+        values: dict = {"window_s": THROUGHPUT_WINDOW_S}
+        message = "no pairs tracked yet"
+        if self._share is not None:
+            done, arrived = self._share
+            share = done / arrived
+            values |= {"tracked_share": share, "pairs_tracked": done, "pairs_arrived": arrived}
+            message = (f"{100 * share:.0f} % of the pairs tracked in the last "
+                       f"{THROUGHPUT_WINDOW_S:g} s ({done} of {arrived})")
+        for side in SIDES:
+            times = sorted(self.schedule.track_times[side])
+            if times:
+                values[f"{side}_track_ms"] = 1e3 * times[len(times) // 2]
+            values[f"{side}_track_limit_s"] = self.schedule.limit(side)
+        return diagnostics.status(f"{self.health.name}/pace", diagnostics.OK, message, values)
 
     def _announce_reference(self, stamp) -> None:
         """Once per reference: the specimen frame as a transform (latched, and on /tf_static
@@ -661,7 +789,10 @@ class StereoNode(DicNode):
             # rather than published with one tile's band missing
             self.schedule.dropped["not_tracked"] += 1
             return
-        job = PairInput(self.reference.pair, pair, lh, lt, rt,
+        # stamped like the pair on the stream's clock (a re-synchronised camera's tracks
+        # carry its own stamps)
+        header = Header(stamp=ns_to_stamp(pair.left_ns), frame_id=lh.frame_id)
+        job = PairInput(self.reference.pair, pair, header, lt, rt,
                         self.images["left"].get(pair.left_ns),
                         self.images["right"].get(pair.right_ns),
                         self._first_seen.pop(pair.left_ns, now_s()))
@@ -682,6 +813,7 @@ class StereoNode(DicNode):
                                 reference_timeout_s=p["wait_timeout_s"])
         for text in self.schedule.expire(now):
             self.notice(text)
+        self._check_new_trackers()
         ref = self.reference
         missing = self.phase == "choose" and self.rig is not None and self._trackers_missing()
         if not missing:
@@ -706,9 +838,12 @@ class StereoNode(DicNode):
         window = self._throughput_window
         if now - window[0] < THROUGHPUT_WINDOW_S:
             return
-        done, busy = self.schedule.processed, self.schedule.dropped["busy"]
-        done_in, busy_in = done - window[1], busy - window[2]
-        self._throughput_window = (now, done, busy)
+        done, dropped = self.schedule.processed, sum(self.schedule.dropped.values())
+        done_in, dropped_in = done - window[1], dropped - window[2]
+        busy_in = self.schedule.dropped["busy"] - window[3]
+        self._throughput_window = (now, done, dropped, self.schedule.dropped["busy"])
+        if self.phase == "tracking" and done_in + dropped_in:  # (a stream that stopped: kept)
+            self._share = (done_in, done_in + dropped_in)
         if self.phase == "tracking" and busy_in > 0:
             share = done_in / max(done_in + busy_in, 1)
             self.notice(f"the graph tracked {done_in} of {done_in + busy_in} pairs in the last "
@@ -716,25 +851,16 @@ class StereoNode(DicNode):
                         "dropped whole; a coarser grid (tracker.step), fewer points (roi) or "
                         "a lower camera rate lets it keep up")
 
-    def _new_reference(self, why: str) -> None:
+    def _new_reference(self, why: str, *, operator: bool = False) -> None:
         if self.reference is not None:
             self.notice(why)
+        if self.ledger.current:  # the outputs so far belong to a reference that is given up
+            self.ledger.lost(why, operator=operator)
+            self.publish_health()
         self.reference = None
         self.phase = "choose"
         self.schedule.stop()
         self.schedule.latest = None  # the next pair, not one already seen
-
-    def _restart_stream(self, side: str, last: int, stamp: int) -> None:
-        """A camera's stamps went back: another recording, or a camera restarted."""
-        self.notice(f"{side} image stamps went back by {(last - stamp) / 1e9:.1f} s (a camera "
-                    "restarted or a bag played again): a new reference pair is taken")
-        self._last_stamp.clear()
-        self.schedule.restart()
-        self.reference = None
-        self.phase = "choose"
-        self._watch = StaleWatch(SIDES, timeout_s=STALE_TIMEOUT_S)
-        for kept in self.images.values():
-            kept.clear()
 
     def _show_state(self) -> None:
         ref = self.reference
@@ -761,8 +887,12 @@ class StereoNode(DicNode):
 
     def _count_drops(self) -> None:
         """The scheduler's counts by cause are the node's dropped pairs."""
-        self.health.dropped_by_cause = self.schedule.drop_counts()
-        self.health.dropped_frames = sum(self.health.dropped_by_cause.values())
+        by_cause = self.schedule.drop_counts()
+        self.health.dropped_frames = sum(by_cause.values())  # pairs
+        for side in SIDES:  # images refused for their stamps (not pairs: not in the sum)
+            by_cause.update({f"{side}_stamp_{reason}": n
+                             for reason, n in self._stamps[side].refused.items()})
+        self.health.dropped_by_cause = by_cause
 
     # ------------------------------------------------------------------ work (worker thread)
     def _work_match(self, ref: Reference, grid: CameraGrid, rig, params: dict) -> Seeds:
@@ -775,6 +905,8 @@ class StereoNode(DicNode):
             & np.all(np.isfinite(right_px), 1)
         self._session = _new_session(ref.pair, grid.grid_shape, left_px, right_px, valid,
                                      rig, params)
+        self._session.reference_id = reference_id(ref.pair.left_ns, left, left_px, right_px,
+                                                  valid)
         self.get_logger().info(
             f"reference pair {ref.pair.left_ns}: {int(valid.sum())}/{valid.size} points "
             f"matched in {1e3 * (now_s() - t0):.0f} ms")
@@ -782,7 +914,7 @@ class StereoNode(DicNode):
             self, left_image=np.array(left), right_image=np.array(right), left_px=left_px,
             right_px=right_px, valid=valid, grid_shape=grid.grid_shape,
             stamp_ns=ref.pair.left_ns, ids=grid["id"], rig=rig)
-        return Seeds(right_px, valid)
+        return Seeds(right_px, valid, self._session.reference_id)
 
     def _work_pair(self, job: PairInput) -> Triangulated | None:
         session = self._session
@@ -821,7 +953,7 @@ class StereoNode(DicNode):
         report = {"stamp": int(job.pair.left_ns), "valid_fraction": result.valid_fraction,
                   "epipolar_rms_px": result.epipolar_rms_px, "mean_zncc": mean_zncc,
                   "stamp_offset_ms": (job.pair.right_ns - job.pair.left_ns) / 1e6,
-                  "warnings": warnings}
+                  "warnings": warnings, "reference_id": session.reference_id}
         if session.recalibrated:
             report["recalibrated"] = session.recalibrated
         self.last_pair_report = report
@@ -871,6 +1003,8 @@ class StereoNode(DicNode):
         self._session = _new_session(pair, saved.grid_shape, ref.left_px, ref.right_px,
                                      ref.valid, self.rig, self.params)
         self._session.saved = saved
+        self._session.reference_id = reference_id(pair.left_ns, saved.left_image, saved.points,
+                                                  saved.right_points, saved.right_valid)
         for side, rotation in corrections:
             self._session.reconstructor.correct_camera_motion(side, rotation)
             angle = np.degrees(np.linalg.norm(rotation_vector(rotation)))
@@ -882,6 +1016,7 @@ class StereoNode(DicNode):
         self.emit(topics.REL_SEEDS, clouds.make(
             right_msg.header.stamp, topics.RIGHT_FRAME, saved.grid_shape,
             {"x": ref.right_px[:, 0], "y": ref.right_px[:, 1]}, ref.valid, ids))
+        self._adopt_reference(self._session.reference_id, left_msg.header.stamp)
         self._announce_reference(left_msg.header.stamp)
 
 

@@ -21,6 +21,7 @@ REL_LEFT_REFERENCE = "left/dic/reference"
 REL_LOAD_WRENCH = "load/wrench"  # the testing machine's load (docs/gauges.md)
 REL_LOAD_FORCE = "load/force"
 REL_SEEDS = "right/dic/seeds"
+REL_REFERENCE_ID = "dic/reference_id"  # latched std_msgs/String (docs/live.md)
 
 
 def image(camera: str) -> str:
