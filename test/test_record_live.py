@@ -23,7 +23,7 @@ from nodes_helpers import outputs_by_stamp
 from stereo_dic.cli.main import main as cli
 from stereo_dic.record import folder as layout
 from stereo_dic.report.run_status import read_run_status
-from stereo_dic.ros.bag import bag_topics
+from stereo_dic.ros.bag import bag_topics, read_messages
 from stereo_dic.synthetic.plate_stream import ping_pong, rigid_motions, write_plate_bag
 
 pytestmark = pytest.mark.ros
@@ -51,21 +51,17 @@ def recorded_run(bag, tmp_path, env, *, processes: bool = True) -> LiveRun:
 
 class OtherPublishers:
     """What other nodes of a rig publish beside the graph: a load cell (an input named by
-    ``--record-topics``), a gauge under ``dic/gauges`` and the latched ``dic/reference_id``;
-    the recorder finds them by discovery, whatever their type."""
+    ``--record-topics``) and a gauge under ``dic/gauges``; the recorder finds them by
+    discovery, whatever their type."""
 
     def __init__(self, run: LiveRun) -> None:
         from geometry_msgs.msg import WrenchStamped
-        from std_msgs.msg import String
 
         from stereo_dic.ros import qos
         node, ns = run.watcher.node, run.namespace
         self.load = node.create_publisher(WrenchStamped, f"{ns}/load", qos.results_qos())
         self.gauge = node.create_publisher(WrenchStamped, f"{ns}/dic/gauges/probe",
                                            qos.results_qos())
-        self.reference_id = node.create_publisher(String, f"{ns}/dic/reference_id",
-                                                  qos.latched_qos())
-        self.reference_id.publish(String(data="test-reference-1"))
         self.node, self.msg = node, WrenchStamped()
 
     def publish(self) -> None:
@@ -114,7 +110,11 @@ def test_a_recorded_live_test_is_reported_exported_and_reprocessed_to_the_same_v
     assert bag_topics(test_dir / layout.INPUT)[f"{ns}/load"][1] >= 5
     results = bag_topics(test_dir / layout.RESULTS)
     assert results[f"{ns}/dic/gauges/probe"][1] >= 5
+    # the stereo node's latched reference id: one reference, the one every pair names
     assert results[f"{ns}/dic/reference_id"] == ("std_msgs/msg/String", 1)
+    (_, _, id_msg), = read_messages(test_dir / layout.RESULTS, [f"{ns}/dic/reference_id"])
+    assert {f["reference_id"] for f in summary["frames"]} == {id_msg.data}
+    assert summary["references"] == [id_msg.data]
     # how many pairs the graph keeps up with is test_live's business (and the machine's load:
     # a slow reference match drops the pairs that came meanwhile: 5 of 40 at load 8); here
     # enough to compare
