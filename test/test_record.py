@@ -327,3 +327,32 @@ def test_the_recorder_says_on_diagnostics_what_it_did_not_record(tmp_path):
     summary = json.loads((tmp_path / "test" / layout.SUMMARY).read_text())
     assert summary["status"] == "failed" and summary["recording"]["not_recorded_causes"] == \
         {"queue_full": 1}
+
+
+def test_the_recorder_takes_compressed_images_the_load_and_a_drivers_topics(tmp_path):
+    """A driver's layout (run --left-topic /cam0/image_raw/compressed) and the machine's load
+    are recorded under the graph's names, so process takes the input as it is."""
+    from geometry_msgs.msg import WrenchStamped
+    from sensor_msgs.msg import CompressedImage
+
+    from stereo_dic.nodes.inputs import camera_remaps
+    from stereo_dic.nodes.offline import OfflineGraph
+    spec = graph.recorder_spec(tmp_path / "test", run_id="r")
+    remaps = camera_remaps("/cam0/image_raw/compressed", "/cam1/image_raw/compressed")
+    spec = graph.NodeSpec(spec.kind, spec.name, spec.params, remaps=remaps)
+    png = CompressedImage(format="mono8; png compressed mono8")
+    png.header.stamp = ns_to_stamp(T0)
+    png.data = bytes(np.frombuffer(b"\x89PNG not decoded by the recorder", np.uint8))
+    load = WrenchStamped()
+    load.header.stamp = ns_to_stamp(T0)
+    load.wrench.force.z = -1200.0
+    with OfflineGraph([spec]) as g:
+        subscriptions = {s.topic_name: s for s in g.node("recorder_node").subscriptions}
+        assert "/cam0/image_raw/compressed" in subscriptions  # the driver's topic, remapped
+        subscriptions["/cam0/image_raw/compressed"].callback(serialize_message(png))
+        subscriptions[f"{NS}/load/wrench"].callback(serialize_message(load))
+        g.node("recorder_node").record.close()
+    topics = bag_topics(tmp_path / "test" / layout.INPUT)
+    assert topics[f"{NS}/left/image_raw/compressed"] == ("sensor_msgs/msg/CompressedImage", 1)
+    assert topics[f"{NS}/load/wrench"] == ("geometry_msgs/msg/WrenchStamped", 1)
+    assert json.loads((tmp_path / "test" / layout.SUMMARY).read_text())["pairs_in_input"] == 1

@@ -152,8 +152,10 @@ class RecorderNode(DicNode):
 
     def _add(self, bag: str, topic: str, msg_type: type, profile, *, adaptive: bool = False
              ) -> None:
-        name = self.fq(topic)
-        self._subscribed.add(name)
+        # the graph's name, not a driver's it is remapped to (run --left-topic): the input
+        # bag is one that process takes as it is
+        name = self.resolve_topic_name(topic, only_expand=True)
+        self._subscribed.add(self.fq(topic))
         msgtype = f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
         stamped = next(iter(msg_type.get_fields_and_field_types().values()), "") == \
             "std_msgs/Header"
