@@ -22,6 +22,7 @@ holds exactly the same reference as the original one.
 """
 from __future__ import annotations
 
+import base64
 import hashlib
 import io
 import json
@@ -158,8 +159,7 @@ def save_progress(state_dir: str | Path, state: ReferenceState, *, stamp_ns: int
                          ("right_displacement", right_displacement, 2),
                          ("warm_start", warm_start, -1)):
         if d is not None:
-            d = np.asarray(d, dtype=np.float64).reshape(n, cols)
-            doc[key] = [[_finite_or_none(x) for x in row] for row in d]
+            doc[key] = _packed(np.asarray(d, dtype=np.float64).reshape(n, cols))
     # no fsync: progress is a hint (a lost update only costs a cold start), and it is written
     # every frame
     write_atomic(Path(state_dir) / PROGRESS, json.dumps(doc), durable=False)
@@ -270,9 +270,7 @@ def load_progress(state_dir: str | Path, state: ReferenceState) -> Progress | No
         arrays = {}
         for key in ("displacement", "right_displacement", "warm_start"):
             if key in doc:
-                a = np.array([[np.nan if x is None else x for x in row] for row in doc[key]],
-                             dtype=np.float64)
-                arrays[key] = a.reshape(n, 2 if key != "warm_start" else -1)
+                arrays[key] = _unpacked(doc[key]).reshape(n, 2 if key != "warm_start" else -1)
         return Progress(state.fingerprint, int(doc["stamp_ns"]), int(doc["frames_done"]),
                         arrays.get("displacement"), arrays.get("right_displacement"),
                         arrays.get("warm_start"))
@@ -452,8 +450,21 @@ def _same_value(a: Any, b: Any) -> bool:
     return a == b
 
 
-def _finite_or_none(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
+def _packed(a: np.ndarray) -> dict[str, Any]:
+    """An array as exact little-endian float64 bytes in base64: a resumed tracker starts from
+    bit for bit the same guess, and a 7,500-point warm start packs in well under a millisecond
+    (a JSON list of floats took 40-80 ms, too slow to write every frame)."""
+    data = np.ascontiguousarray(a, dtype="<f8")
+    return {"shape": list(data.shape), "float64_base64": base64.b64encode(data.tobytes()).decode()}
+
+
+def _unpacked(value: Any) -> np.ndarray:
+    """``_packed``'s array, or a list of rows with None for NaN (the earlier format)."""
+    if isinstance(value, dict):
+        raw = base64.b64decode(value["float64_base64"], validate=True)
+        return np.frombuffer(raw, dtype="<f8").reshape(value["shape"]).astype(np.float64)
+    return np.array([[np.nan if x is None else x for x in row] for row in value],
+                    dtype=np.float64)
 
 
 def _sha256(path: Path) -> str:

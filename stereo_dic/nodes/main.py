@@ -41,6 +41,11 @@ def spin(kind: str, args: list[str] | None = None) -> None:
         stop.spin(executor)
     except KeyboardInterrupt:
         pass  # stopped while it started
+    except Exception:
+        if not stop.requested:
+            raise
+        # stopped while it started, inside an import that turned the KeyboardInterrupt into
+        # an error of its own (rclpy's C extension loader raises ImportError): still a stop
     finally:
         stop.stopping()
         if node is not None:

@@ -6,7 +6,6 @@ takes up (``stereo_dic.core.state``).
 """
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
@@ -88,13 +87,6 @@ def save_tracker_reference(node, session):
         params=reference_params(node))
 
 
-#: a live tracker records its progress at most this often (s): the warm start as JSON costs
-#: 40-80 ms at 7,500 points on this 2-core machine (measured under load), i.e. 4-8 % of a core
-#: per tracker once a second, too much for every frame; a resumed tracker starts from a guess
-#: up to this old (progress is a hint, core/state.py: a guess too far off is re-seeded). On
-#: the offline bus every frame, so that a resumed ``process``-like run is deterministic.
-PROGRESS_PERIOD_S = 5.0
-_progress_saved: dict[tuple[int, int], float] = {}  # (node, session) -> monotonic time
 
 
 def save_tracker_progress(node, session) -> None:
@@ -106,11 +98,8 @@ def save_tracker_progress(node, session) -> None:
     folder = state_dir_of(node)
     if folder is None or session.saved is None:
         return
-    if node.bus is None:  # live (see PROGRESS_PERIOD_S)
-        key, now = (id(node), id(session)), time.monotonic()
-        if now - _progress_saved.get(key, -PROGRESS_PERIOD_S) < PROGRESS_PERIOD_S:
-            return
-        _progress_saved[key] = now  # an entry per reference a node takes: a few per test
+    # every frame: a resumed tracker goes on from exactly the last frame's warm start, as an
+    # uninterrupted one (packed as bytes: about 3 ms at 7,500 points, core/state.py)
     now = session.tracker.state()
     st.save_progress(folder, session.saved, stamp_ns=session.last_ns,
                      frames_done=session.frames,
