@@ -270,8 +270,8 @@
 
 /stereo/gauges_fast_node:
   ros__parameters:
-    # max stamp difference of a stereo pair (s; 0 = the same stamp), as the stereo node's [read-only: a change needs a new reference, set it at start]
-    sync_slop: 0.0
+    # largest stamp difference (s) of a left/right pair; 0 = equal stamps only (a hardware trigger); negative (-1, the default) = auto: half the frame period measured from the stamps, nearest stamps paired (free-running cameras; docs/ros-plumbing.md); as the stereo node's [read-only: a change needs a new reference, set it at start]
+    sync_slop: -1.0
 
 /stereo/calibration_node:
   ros__parameters:
@@ -330,6 +330,6 @@
     queue_mb: 512
     # summary.json is rewritten this often while the test runs (status running, with a heartbeat) [read-only: a change needs a new reference, set it at start]
     summary_period_s: 2.0
-    # largest stamp difference (s) of a left/right pair, as the stereo node's (for the count of unpaired images; -1: auto, half the frame period) [read-only: a change needs a new reference, set it at start]
+    # largest stamp difference (s) of a left/right pair; 0 = equal stamps only (a hardware trigger); negative (-1, the default) = auto: half the frame period measured from the stamps, nearest stamps paired (free-running cameras; docs/ros-plumbing.md); as the stereo node's (for the count of unpaired images) [read-only: a change needs a new reference, set it at start]
     sync_slop: -1.0
 

@@ -36,7 +36,7 @@ from stereo_dic.nodes.parameters import ParamSpec
 from stereo_dic.ros import topics
 from stereo_dic.ros.camera_info import rig_from_camera_infos
 from stereo_dic.ros.image import image_to_gray, stamp_to_ns
-from stereo_dic.ros.sync import PairSynchronizer
+from stereo_dic.ros.sync import AUTO_SLOP, SYNC_SLOP_TEXT, PairSynchronizer
 
 FAST = "dic/gauges/fast"
 
@@ -58,8 +58,8 @@ def own_process_settings() -> None:
 
 
 def parameter_specs() -> list[ParamSpec]:
-    return [ParamSpec("sync_slop", 0.0, "max stamp difference of a stereo pair (s; 0 = the "
-                      "same stamp), as the stereo node's", 0.0, 1.0, read_only=True)]
+    return [ParamSpec("sync_slop", AUTO_SLOP, SYNC_SLOP_TEXT + "; as the stereo node's", -1.0,
+                      1.0, read_only=True)]
 
 
 class GaugesFastNode(DicNode):

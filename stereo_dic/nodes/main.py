@@ -76,6 +76,8 @@ def gauges_node() -> None:
 
 def gauges_fast_node() -> None:
     spin("gauges_fast")
+
+
 def recorder_node() -> None:
     spin("recorder")
 

@@ -39,6 +39,7 @@ from stereo_dic.record.live import LiveRecord, prepare_folder
 from stereo_dic.record.results import header_stamp_ns
 from stereo_dic.ros import topics
 from stereo_dic.ros.image import IMAGE_TRANSPORTS
+from stereo_dic.ros.sync import AUTO_SLOP, SYNC_SLOP_TEXT
 
 #: topics found by discovery (their type is the publisher's): outputs of other helpers' nodes
 REFERENCE_ID = "dic/reference_id"
@@ -77,9 +78,8 @@ def parameter_specs() -> list[ParamSpec]:
                   read_only=True),
         ParamSpec("summary_period_s", 2.0, "summary.json is rewritten this often while the "
                   "test runs (status running, with a heartbeat)", 0.2, 60.0, read_only=True),
-        ParamSpec("sync_slop", -1.0, "largest stamp difference (s) of a left/right pair, as "
-                  "the stereo node's (for the count of unpaired images; -1: auto, half the "
-                  "frame period)", -1.0, 1.0, read_only=True),
+        ParamSpec("sync_slop", AUTO_SLOP, SYNC_SLOP_TEXT + "; as the stereo node's (for the "
+                  "count of unpaired images)", -1.0, 1.0, read_only=True),
     ]
 
 
