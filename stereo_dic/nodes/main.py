@@ -11,6 +11,12 @@ import sys
 
 from stereo_dic.nodes.stopping import StopRequest  # light: before the heavy imports
 
+#: nodes spun by rclpy's EventsExecutor where it exists: its C++ event queue costs a
+#: fraction of what the default executor's wait set rebuilt per callback does (the recorder,
+#: which takes every image and every result: 40 % less CPU, docs/record.md); it has no
+#: guard conditions, so only for nodes without worker jobs
+EVENTS_EXECUTOR = ("recorder",)
+
 
 def spin(kind: str, args: list[str] | None = None) -> None:
     """Run one node of ``kind`` (tracker, stereo, strain, calibration, gauges, gauges_fast,
@@ -21,7 +27,6 @@ def spin(kind: str, args: list[str] | None = None) -> None:
     rclpy = None
     try:
         import rclpy
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
 
         from stereo_dic.nodes.catalog import warn_unknown_parameters
@@ -36,7 +41,7 @@ def spin(kind: str, args: list[str] | None = None) -> None:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         node = NODE_CLASSES[kind]()
         warn_unknown_parameters(node)
-        executor = SingleThreadedExecutor()
+        executor = new_executor(kind)
         executor.add_node(node)
         stop.spin(executor)
     except KeyboardInterrupt:
@@ -52,6 +57,18 @@ def spin(kind: str, args: list[str] | None = None) -> None:
             node.destroy_node()
         if rclpy is not None:
             rclpy.try_shutdown()
+
+
+def new_executor(kind: str):
+    """The executor a node of ``kind`` spins on (see ``EVENTS_EXECUTOR``)."""
+    from rclpy.executors import SingleThreadedExecutor
+    if kind in EVENTS_EXECUTOR:
+        try:
+            from rclpy.experimental import EventsExecutor
+            return EventsExecutor()
+        except ImportError:  # an rclpy without it
+            pass
+    return SingleThreadedExecutor()
 
 
 def tracker_node() -> None:

@@ -51,7 +51,9 @@ class Worker:
         self._thread: threading.Thread | None = None
         self._running: Job | None = None
         self._stop = False
-        self._guard = node.create_guard_condition(self._run_done)
+        # made with the first job: a node without jobs (the recorder) can then spin on an
+        # executor that has no guard conditions (rclpy's EventsExecutor, nodes/main.py)
+        self._guard = None
 
     @property
     def inline(self) -> bool:
@@ -72,6 +74,8 @@ class Worker:
                 for j in replaced:
                     self._jobs.remove(j)
             self._jobs.append(job)
+            if self._guard is None:
+                self._guard = self._node.create_guard_condition(self._run_done)
             self._start()
             self._cv.notify_all()
         for j in replaced:

@@ -5,7 +5,8 @@ participant a 32 MB shared-memory segment instead of the built-in 0.5 MB, which 
 1-10 MB images arrive between processes on one host, best effort or reliable (docs/live.md).
 ``large_image_environment`` adds it to an environment unless the user chose a profile of
 their own or another middleware; ``use_large_image_transport`` applies it to this process
-before rclpy starts (every node's ``main`` and ``stereo-dic run``/``play`` call it).
+before rclpy starts (every node's ``main`` and ``stereo-dic run``/``play`` call it), and lets
+the process reuse its image buffers (``stereo_dic.ros.memory``), whatever the middleware.
 """
 from __future__ import annotations
 
@@ -35,6 +36,8 @@ def large_image_environment(env: Mapping[str, str] | None = None) -> dict[str, s
 
 def use_large_image_transport(environ: MutableMapping[str, str] | None = None) -> bool:
     """Set the profile in this process's environment (before rclpy.init); True when set."""
+    from stereo_dic.ros.memory import reuse_large_buffers
+    reuse_large_buffers()
     environ = os.environ if environ is None else environ
     if not wants_profile(environ):
         return False
