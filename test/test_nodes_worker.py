@@ -102,3 +102,40 @@ def test_a_failing_job_is_reported_and_its_recovery_runs(node):
     # the expected error is the recovery's to report; the bug is an internal error
     assert node.health.rejected_messages == 0 and "ZeroDivisionError" in node.health.last_error
     assert node.health.to_status().level == b"\x02"
+
+
+def test_a_node_without_jobs_spins_on_the_events_executor():
+    """The recorder takes no worker jobs: it has no guard condition, which rclpy's
+    EventsExecutor cannot serve, and main.new_executor gives it that executor."""
+    import rclpy
+    from rclpy.context import Context
+
+    from stereo_dic.nodes.main import new_executor
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        n = DicNode("events_test", [], context=ctx)
+        assert not list(n.guards)
+        executor = new_executor("recorder", ctx)
+        if type(executor).__name__ == "SingleThreadedExecutor":
+            pytest.skip("this rclpy has no EventsExecutor")
+        assert new_executor("tracker", ctx).__class__.__name__ == "SingleThreadedExecutor"
+        executor.add_node(n)
+        ticks = []
+        n.create_timer(0.01, lambda: ticks.append(1))
+        deadline = time.monotonic() + 5
+        while len(ticks) < 3 and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        assert len(ticks) >= 3
+        executor.shutdown()
+        n.destroy_node()
+    finally:
+        ctx.try_shutdown()
+
+
+def test_the_first_job_makes_the_guard_condition(node):
+    assert not list(node.guards)
+    got = []
+    node.worker.submit("job", lambda: 7, got.append)
+    spin_until(node, lambda: got == [7])
+    assert len(list(node.guards)) == 1

@@ -59,16 +59,16 @@ def spin(kind: str, args: list[str] | None = None) -> None:
             rclpy.try_shutdown()
 
 
-def new_executor(kind: str):
+def new_executor(kind: str, context=None):
     """The executor a node of ``kind`` spins on (see ``EVENTS_EXECUTOR``)."""
     from rclpy.executors import SingleThreadedExecutor
     if kind in EVENTS_EXECUTOR:
         try:
             from rclpy.experimental import EventsExecutor
-            return EventsExecutor()
+            return EventsExecutor(context=context)
         except ImportError:  # an rclpy without it
             pass
-    return SingleThreadedExecutor()
+    return SingleThreadedExecutor(context=context)
 
 
 def tracker_node() -> None:
