@@ -3,8 +3,9 @@
 The stereo node is the one node that sees both cameras, so it decides (docs/live.md):
 
 1. **The reference pair.** Once a calibration is known (``calibration_dir`` or the camera_info
-   topics) and every camera's tracker(s) are up (subscribed to their track requests, so they
-   receive the images from then on), the first complete image pair becomes the reference:
+   topics) and every camera's tracker(s) are up (subscribed to their track requests and to
+   their images, so they receive the images from then on), the first complete image pair
+   becomes the reference:
    its images are latched on
    ``<camera>/dic/reference_image``. The left tracker(s) answer with their grid on
    ``left/dic/reference``; the node matches it into the right reference image on its worker
@@ -593,14 +594,14 @@ class StereoNode(DicNode):
             self._request(side, pair)
 
     def _check_new_trackers(self) -> None:
-        """Live: a camera with more track-request subscribers than at the last tick has a
-        tracker that (re)started or resumed; the request in flight may have been sent while
+        """Live: a camera with more trackers up (``_trackers_up``) than at the last tick has
+        a tracker that (re)started or resumed; the request in flight may have been sent while
         it was down, so it is sent again at once (a resumed tracker does not track the
         reference frame, so this is how it announces itself)."""
         if self.bus is not None:
             return
         for side in SIDES:
-            count = self.outputs[topics.track_request(side)].get_subscription_count()
+            count = self._trackers_up(side)
             known = self._subscribers[side]
             if known is not None and count > known and self.phase == "tracking":
                 self._ask_again(side, "subscribed (a tracker started)")
@@ -636,9 +637,19 @@ class StereoNode(DicNode):
         if self.bus is not None:
             return []
         tiles = self.params["tile_count"]
-        return [f"{side} ({self.outputs[topics.track_request(side)].get_subscription_count()}"
-                f" of {tiles})" for side in SIDES
-                if self.outputs[topics.track_request(side)].get_subscription_count() < tiles]
+        up = {side: self._trackers_up(side) for side in SIDES}
+        return [f"{side} ({up[side]} of {tiles})" for side in SIDES if up[side] < tiles]
+
+    def _trackers_up(self, side: str) -> int:
+        """Trackers of ``side`` subscribed to their track requests and to their images: a
+        tracker subscribes to the images once it has seen their publisher (adaptive QoS), so
+        one that listens for requests only would be asked for images it never receives."""
+        def subscribers(topic: str) -> set[tuple[str, str]]:
+            infos = self.get_subscriptions_info_by_topic(self.resolve_topic_name(topic))
+            return {(i.node_namespace, i.node_name) for i in infos}
+        images = set().union(*(subscribers(topics.image(side) + suffix)
+                               for suffix, _ in IMAGE_TRANSPORTS))
+        return len(subscribers(topics.track_request(side)) & images)
 
     def _choose_reference(self) -> None:
         pair = self.schedule.latest
