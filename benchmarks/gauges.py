@@ -179,7 +179,8 @@ def core_case(size: tuple[int, int], points: int, pairs: int) -> dict:
             cpu.append(time.process_time() - c0)
             valid.append(np.mean([v.valid for v in values]))
         out[label] = {"threads": n_threads, "nodes": int(len(fast.nodes)),
-                      "trackers_per_camera": len(fast._trackers), "problems": problems,
+                      "trackers_per_camera": fast.cameras["left"].tracker_count,
+                      "problems": problems,
                       "wall_ms": {k: float(1e3 * np.percentile(wall, q)) for k, q in
                                   (("median", 50), ("p95", 95), ("max", 100))},
                       "cpu_ms_median": float(1e3 * np.median(cpu)),

@@ -23,6 +23,8 @@
     state_dir: ''
     # take up the reference saved in state_dir instead of taking a new one (refused if it belongs to other settings) [read-only: a change needs a new reference, set it at start]
     resume: false
+    # stereo: also track the gauges fast node's nodes (<camera>/dic/gauge_nodes) in every image and publish <camera>/dic/gauge_track (docs/gauges.md#the-fast-path) [read-only: a change needs a new reference, set it at start]
+    gauge_tracking: false
     # field that colours the points in <camera>/dic/overlay (one of: u, v, zncc)
     overlay.field: zncc
     # largest rate of <camera>/dic/overlay (per second; offline per second of the image stamps); 0 = off
@@ -106,6 +108,8 @@
     state_dir: ''
     # take up the reference saved in state_dir instead of taking a new one (refused if it belongs to other settings) [read-only: a change needs a new reference, set it at start]
     resume: false
+    # stereo: also track the gauges fast node's nodes (<camera>/dic/gauge_nodes) in every image and publish <camera>/dic/gauge_track (docs/gauges.md#the-fast-path) [read-only: a change needs a new reference, set it at start]
+    gauge_tracking: false
     # field that colours the points in <camera>/dic/overlay (one of: u, v, zncc)
     overlay.field: zncc
     # largest rate of <camera>/dic/overlay (per second; offline per second of the image stamps); 0 = off
@@ -272,6 +276,8 @@
   ros__parameters:
     # largest stamp difference (s) of a left/right pair; 0 = equal stamps only (a hardware trigger); negative (-1, the default) = auto: half the frame period measured from the stamps, nearest stamps paired (free-running cameras; docs/ros-plumbing.md); as the stereo node's [read-only: a change needs a new reference, set it at start]
     sync_slop: -1.0
+    # trackers: the tracker nodes track the gauges' nodes in every image (<camera>/dic/gauge_track); images: this node tracks them in the images itself (one of: trackers, images) [read-only: a change needs a new reference, set it at start]
+    input: trackers
 
 /stereo/calibration_node:
   ros__parameters:

@@ -223,26 +223,43 @@ def test_export_and_report_carry_the_gauges(processed, tmp_path):
     assert "gauges.png" in Path(page).read_text()
 
 
-def test_fast_path_gives_the_full_field_values_at_every_pair(tensile):
+MOVED_EXT = f"extensometer {CX} 200 {CX} 300"
+
+
+@pytest.mark.parametrize("source", ["trackers", "images"])
+def test_fast_path_gives_the_full_field_values_at_every_pair(tensile, source):
     """The fast path tracks only the extensometer's and probe's nodes (from the latched
-    reference, seeds and definitions) and finds what the full field finds. (The bag without
-    the load: no load messages either.)"""
+    reference, seeds and definitions) and finds what the full field finds, whether the tracker
+    nodes track those nodes in their images (``gauge_track``) or the fast node does; the
+    extensometer moved before the 4th pair is measured where it was moved to from that pair
+    on. (The bag without the load: no load messages either.)"""
     from rclpy.parameter import Parameter
 
     from stereo_dic.nodes import graph
     from stereo_dic.nodes.offline import OfflineGraph
     bag = tensile[0].parent / "plain"
     out = []
-    with OfflineGraph(graph.stereo_graph(fast_gauges=True)) as g:
+    specs = [graph.NodeSpec(s.kind, s.name, {**s.params, "input": source})
+             if s.kind == "gauges_fast" else s for s in graph.stereo_graph(fast_gauges=True)]
+    with OfflineGraph(specs) as g:
         g.bus.listeners.append(lambda t, m: out.append((t, m)))
-        results = g.node("gauges_node").set_parameters([
+        node = g.node("gauges_node")
+        results = node.set_parameters([
             Parameter("gauges.ext", value=EXT), Parameter("gauges.pr", value=PROBE),
             Parameter("gauges.sg", value=GAUGE)])
         assert all(r.successful for r in results)
+        pairs = 0
         for topic, _, msg in read_messages(bag):
+            if topic.endswith("left/image_raw"):
+                pairs += 1
+                if pairs == 4:
+                    (moved,) = node.set_parameters([Parameter("gauges.ext", value=MOVED_EXT)])
+                    assert moved.successful, moved.reason
             g.deliver(topic, msg)
         fast_node = g.node("gauges_fast_node")
         assert 0 < len(fast_node.fast.nodes) < 60  # two ends and a probe, not the grid
+        tracks = [t for t, _ in out if t.endswith("/dic/gauge_track")]
+        assert len(tracks) == (2 * (FRAMES - 1) if source == "trackers" else 0)
     assert not [t for t, _ in out if t == "/stereo/dic/gauges/load"]
     full = {stamp_to_ns(m.header.stamp): _channels(m) for t, m in out
             if t == "/stereo/dic/gauges"}
@@ -252,9 +269,12 @@ def test_fast_path_gives_the_full_field_values_at_every_pair(tensile):
     assert sorted(fast) == sorted(full)[1:]
     for stamp, c in fast.items():
         assert "sg/exx" not in c and c["ext/valid"] == 1
+        assert c["ext/length0"] == pytest.approx(full[stamp]["ext/length0"], rel=1e-6)
         assert c["ext/strain"] == pytest.approx(full[stamp]["ext/strain"], abs=1e-6)
         for ax in "xyz":
             assert c[f"pr/d{ax}"] == pytest.approx(full[stamp][f"pr/d{ax}"], abs=1e-7)
+    lengths = [fast[s]["ext/length0"] for s in sorted(fast)]  # pairs 2..6; moved at 4
+    assert lengths[2] == pytest.approx(lengths[0] * 100 / 250, rel=0.02)
 
 
 def test_curve_image_is_published_live_while_subscribed():

@@ -4,11 +4,17 @@ graph (``core.gauges.fast``; docs/gauges.md#the-fast-path).
 It takes everything from what the graph already latched: the gauge definitions of the gauges
 node (``dic/gauges/definitions``), the reference pair (``left|right/dic/reference_image``),
 the left grid (``left/dic/reference``), the right camera's seeds (``right/dic/seeds``) and the
-calibration (``left|right/camera_info``). It tracks only the grid nodes those gauges need, in
-both cameras, for every stereo pair that arrives (the newest pair wins while it works, drops
-counted on ``/diagnostics``), and publishes ``dic/gauges/fast`` (sensor_msgs/JointState,
-channels as on ``dic/gauges``) with the pair's stamp. Strain gauges and field statistics need
-the strain field and stay on ``dic/gauges``.
+calibration (``left|right/camera_info``), and selects the grid nodes those gauges need.
+
+``input: trackers`` (default): it latches the selection per camera on
+``<camera>/dic/gauge_nodes``; the tracker nodes (``gauge_tracking``, nodes/gauge_tracking.py)
+track those nodes in every image they receive and publish ``<camera>/dic/gauge_track``; this
+node pairs the two small streams by stamp, triangulates and evaluates. ``input: images``: it
+subscribes to both cameras' images and tracks the nodes itself (one process; every image is
+then deserialised once more). Either way the newest pair wins while it works (drops counted
+on ``/diagnostics``) and it publishes ``dic/gauges/fast`` (sensor_msgs/JointState, channels as
+on ``dic/gauges``) with the pair's stamp. Strain gauges and field statistics need the strain
+field and stay on ``dic/gauges``.
 """
 from __future__ import annotations
 
@@ -17,11 +23,11 @@ from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2
 
 from stereo_dic.core.gauges.definitions import parse_gauge
-from stereo_dic.core.gauges.fast import FastGauges, FastReference
+from stereo_dic.core.gauges.fast import CAMERAS, FastGauges, FastReference
 from stereo_dic.core.gauges.gauge_set import flatten
 from stereo_dic.core.stereo import triangulation
 from stereo_dic.errors import InputError
-from stereo_dic.nodes import clouds
+from stereo_dic.nodes import clouds, gauge_tracking
 from stereo_dic.nodes.common import (
     CAMERA_INFO_QOS,
     IMAGE_QOS,
@@ -39,6 +45,7 @@ from stereo_dic.ros.image import image_to_gray, stamp_to_ns
 from stereo_dic.ros.sync import AUTO_SLOP, SYNC_SLOP_TEXT, PairSynchronizer
 
 FAST = "dic/gauges/fast"
+INPUTS = ("trackers", "images")
 
 
 def own_process_settings() -> None:
@@ -59,7 +66,10 @@ def own_process_settings() -> None:
 
 def parameter_specs() -> list[ParamSpec]:
     return [ParamSpec("sync_slop", AUTO_SLOP, SYNC_SLOP_TEXT + "; as the stereo node's", -1.0,
-                      1.0, read_only=True)]
+                      1.0, read_only=True),
+            ParamSpec("input", "trackers", "trackers: the tracker nodes track the gauges' nodes "
+                      "in every image (<camera>/dic/gauge_track); images: this node tracks "
+                      "them in the images itself", choices=INPUTS, read_only=True)]
 
 
 class GaugesFastNode(DicNode):
@@ -68,16 +78,23 @@ class GaugesFastNode(DicNode):
     def __init__(self, *, name: str = "gauges_fast_node", **node_kwargs) -> None:
         super().__init__(name, parameter_specs(), **node_kwargs)
         self.fast = FastGauges()
-        self.warm_up(self.fast.settings, given_points=True)  # before subscribing (docs/live.md)
+        self.from_images = self.params["input"] == "images"
+        if self.from_images:  # before subscribing (docs/live.md)
+            self.warm_up(self.fast.settings, given_points=True)
         triangulation.warm_up()
         self._latched: dict[str, object] = {}
         self._grid_tiles: dict[int, dict] = {}  # id -> (x, y) of the left grid
         self._definitions: dict[str, str] = {}
         self._problems: list[str] = []
         self.sync = PairSynchronizer(self._pair, slop_s=self.params["sync_slop"], queue_size=4)
-        for side in ("left", "right"):
-            self.add_input(f"{side}/image_raw", Image, self._image(side), IMAGE_QOS,
-                           adaptive=True)
+        for side in CAMERAS:
+            if self.from_images:
+                self.add_input(f"{side}/image_raw", Image, self._image(side), IMAGE_QOS,
+                               adaptive=True)
+            else:
+                self.add_input(gauge_tracking.track_topic(side), PointCloud2, self._image(side),
+                               RESULT_QOS)
+                self.add_output(gauge_tracking.nodes_topic(side), PointCloud2, LATCHED_QOS)
             self.add_input(f"{side}/camera_info", CameraInfo, self._keep_info(f"{side}_info"),
                            CAMERA_INFO_QOS)
             self.add_input(f"{side}/dic/reference_image", Image,
@@ -145,18 +162,24 @@ class GaugesFastNode(DicNode):
             except InputError as exc:
                 self.reject(str(exc))
         t0 = now_s()
-        self._problems = self.fast.set_reference(ref, gauges)
+        self._problems = self.fast.set_reference(ref, gauges, trackers=self.from_images)
         for p in self._problems:
             self.notice(f"fast path: {p}")
+        if not self.from_images and self.fast.ready:
+            stamp = L["seeds"].header.stamp
+            for camera in CAMERAS:
+                self.emit(gauge_tracking.nodes_topic(camera), gauge_tracking.nodes_message(
+                    stamp, topics.frame(camera), self.fast.selection[camera]))
         self.get_logger().info(f"fast path: {len(self.fast.gauges)} gauges on "
                                f"{len(self.fast.nodes)} grid nodes, set up in "
                                f"{now_s() - t0:.2f} s")
 
     # ------------------------------------------------------------ the pairs
     def _image(self, side: str):
+        """An image (``input: images``) or a gauge track of one camera, to be paired."""
         add = self.sync.add_left if side == "left" else self.sync.add_right
 
-        def callback(msg: Image) -> None:
+        def callback(msg) -> None:
             add(stamp_to_ns(msg.header.stamp), msg)
         return callback
 
@@ -167,9 +190,19 @@ class GaugesFastNode(DicNode):
         self.worker.submit("fast", lambda: self._track(left.payload, right.payload),
                            lane="fast", dropped=lambda: self.health.dropped(cause="busy"))
 
-    def _track(self, left: Image, right: Image) -> None:
+    def _track(self, left, right) -> None:
         t0 = now_s()
-        values = self.fast.track(image_to_gray(left), image_to_gray(right))
+        if self.from_images:
+            values = self.fast.track(image_to_gray(left), image_to_gray(right))
+        else:
+            try:
+                values = self.fast.evaluate(gauge_tracking.read_track(left),
+                                            gauge_tracking.read_track(right))
+            except InputError as exc:  # tracks of the selection before the last change
+                self.health.dropped(cause="other_selection")
+                self.get_logger().info(f"fast path: pair skipped: {exc}",
+                                       throttle_duration_sec=5.0)
+                return
         self.emit(FAST, joint_state(left.header.stamp, topics.SPECIMEN_FRAME, *flatten(values)))
         processing = now_s() - t0
         ok = [v.valid for v in values]

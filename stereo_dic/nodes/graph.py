@@ -71,8 +71,10 @@ def stereo_graph(*, tiles: int = 1, calibration_dir: str | None = None,
     specs = []
     for camera in ("left", "right"):
         for i, name in enumerate(tracker_names(camera, tiles)):
+            # the fast gauges' nodes: in the first tile's process (docs/gauges.md)
+            fast = {"gauge_tracking": True} if fast_gauges and i == 0 else {}
             specs.append(NodeSpec("tracker", name, {"camera": camera, "tile_index": i,
-                                                    "tile_count": tiles, **off}))
+                                                    "tile_count": tiles, **off, **fast}))
     stereo = {"tile_count": tiles, **off}
     if calibration_dir:
         stereo["calibration_dir"] = str(calibration_dir)

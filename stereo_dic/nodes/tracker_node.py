@@ -40,7 +40,7 @@ from std_srvs.srv import Trigger
 
 from stereo_dic.core.tracking.guards import guarded_track
 from stereo_dic.errors import InputError
-from stereo_dic.nodes import clouds, diagnostics, overlays, resume
+from stereo_dic.nodes import clouds, diagnostics, gauge_tracking, overlays, resume
 from stereo_dic.nodes.common import (
     IMAGE_QOS,
     LATCHED_QOS,
@@ -140,6 +140,7 @@ def parameter_specs() -> list[ParamSpec]:
                   "restarts (empty: not kept)", read_only=True),
         ParamSpec("resume", False, "take up the reference saved in state_dir instead of "
                   "taking a new one (refused if it belongs to other settings)", read_only=True),
+        gauge_tracking.parameter_spec(),
         *overlays.parameter_specs("zncc", overlays.TRACK_FIELDS, "<camera>/dic/overlay"),
         *tracker_specs(),
     ]
@@ -230,6 +231,9 @@ class TrackerNode(DicNode):
             else:
                 self.add_input(topics.REL_SEEDS, PointCloud2, self.on_seeds, LATCHED_QOS)
         self.overlay = overlays.TrackOverlay(self, overlays.track_topic(cam, *self.tile))
+        # the fast gauges' nodes, in every image (nodes/gauge_tracking.py)
+        self.gauges = (gauge_tracking.GaugeTracking(self, cam) if self.mode == "stereo"
+                       and self.params["gauge_tracking"] else None)
         self.create_service(Trigger, "~/reset_reference", self.on_reset_reference)
         self._watch = self.create_timer(1.0, self.guard(self._check_waiting, "timer"))
         resumed = self._load_saved()  # state_dir + resume
@@ -255,6 +259,11 @@ class TrackerNode(DicNode):
         return [diagnostics.status(f"{self.health.name}/reference", diagnostics.ERROR,
                                    self._state_error, {"cause": self._state_error})]
 
+    def destroy_node(self) -> None:
+        if self.gauges is not None:
+            self.gauges.close()
+        super().destroy_node()
+
     @property
     def tracker(self):
         """The core Tracker in use (None before the first reference)."""
@@ -276,6 +285,8 @@ class TrackerNode(DicNode):
         if self.mode == "2d":
             self._image_2d(msg, stamp)
             return
+        if self.gauges is not None:
+            self.gauges.image(msg)
         if self.last_ns is not None and stamp <= self.last_ns:
             self.health.dropped(cause="old")  # repeated or late: never tracked twice
             return
@@ -319,6 +330,8 @@ class TrackerNode(DicNode):
         """The stereo node chose a reference pair: this camera's image of it."""
         check_image(msg)
         self._reference_image = msg
+        if self.gauges is not None:
+            self.gauges.reference_image(msg)
         self._try_reference()
 
     def on_seeds(self, msg: PointCloud2) -> None:

@@ -1,18 +1,25 @@
 """The fast path of the point gauges: track only the grid nodes the extensometers and probes
-need, in both cameras, at every frame, beside the full-field pipeline.
+need, in both cameras, at every frame, beside the full-field pipeline
+(docs/gauges.md#the-fast-path).
 
 ``FastGauges.set_reference`` takes what the full-field graph fixed at its reference: both
 reference images, the left grid (reference pixels by node id), the right camera's stereo seeds
 of the same nodes and the rig. It triangulates the whole reference grid once (the specimen
-frame of ``core.stereo.triangulation.specimen_frame``, as the stereo node fixes it), selects
+frame of ``core.stereo.triangulation.specimen_frame``, as the stereo node fixes it) and selects
 the nodes within the interpolation support of every extensometer end and probe
-(``grid.GaugeGrid.neighbours``, about 13 per point) and gives them to ``Tracker`` objects as
-given points. The nodes around one point are a connected part of their own; a tracker's cold
-start seeds its regions and then at most ``seeding.MAX_PART_SEEDINGS`` parts that growth did
-not reach, so each tracker takes at most that many parts (two trackers per camera for 8
-extensometers). ``track(left, right)`` then costs a few small IC-GN solves, a triangulation of
-those nodes and the local fits, whatever the full grid's size. Strain gauges and field
-statistics need the strain field: they stay on the full-field path.
+(``grid.GaugeGrid.neighbours``, about 13 per point): ``selection[camera]``, a ``CameraNodes``.
+
+The per-camera part, ``CameraGaugeTracker``, tracks one camera's selected nodes in each image
+(``Tracker`` objects with given points) and gives a ``NodeTrack``. It runs where the images
+are: in the tracker node of that camera (live), or inside ``FastGauges.track`` (one process:
+tests, the core benchmark). ``FastGauges.evaluate`` then triangulates the two cameras'
+``NodeTrack`` of one pair and evaluates the gauges. The nodes around one point are a
+connected part of their own; a tracker's cold start seeds its regions and then at most
+``seeding.MAX_PART_SEEDINGS`` parts that growth did not reach, so one ``Tracker`` takes at most
+that many parts (two per camera for 8 extensometers); each prefilters only its parts' boxes
+(``Tracker._prepare``). A pair costs a few small IC-GN solves, a triangulation of those nodes
+and the local fits, whatever the full grid's size. Strain gauges and field statistics need
+the strain field: they stay on the full-field path.
 """
 from __future__ import annotations
 
@@ -30,7 +37,10 @@ from stereo_dic.core.tracking.tracker import Tracker, TrackerSettings
 from stereo_dic.errors import InputError
 
 FAST_KINDS = ("extensometer", "probe")
-GROUP_CELLS = 3  # see _groups
+CAMERAS = ("left", "right")
+# A track's reference pixel may differ from the selection's by float32 rounding only; more
+# means it belongs to another reference or selection.
+SAME_POINT_PX = 1e-2
 
 
 @dataclass
@@ -45,6 +55,74 @@ class FastReference:
     rig: StereoRig
 
 
+@dataclass(frozen=True)
+class CameraNodes:
+    """The nodes one camera tracks: left-grid ``ids`` (n,), their reference pixels in this
+    camera ``points`` (n, 2) and ``group`` (n,), the ``Tracker`` each belongs to."""
+
+    ids: np.ndarray
+    points: np.ndarray
+    group: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.ids)
+        if self.points.shape != (n, 2) or self.group.shape != (n,):
+            raise InputError(f"gauge nodes: {n} ids, points {self.points.shape}, groups "
+                             f"{self.group.shape}")
+
+
+@dataclass(frozen=True)
+class NodeTrack:
+    """One camera's selected nodes in one image: ``ids`` (n,), reference ``points`` (n, 2),
+    displacement ``u``, ``v`` (n,) and ``valid`` (n,); NaN where invalid."""
+
+    ids: np.ndarray
+    points: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    valid: np.ndarray
+
+
+class CameraGaugeTracker:
+    """One camera's part of the fast path: its selected nodes, one ``Tracker`` per group."""
+
+    def __init__(self, settings: TrackerSettings | None = None) -> None:
+        self.settings = settings or TrackerSettings()
+        self.nodes: CameraNodes | None = None
+        self._trackers: list[tuple[np.ndarray, Tracker]] = []  # rows of nodes, tracker
+        self.inside = np.zeros(0, dtype=bool)
+
+    @property
+    def ready(self) -> bool:
+        return bool(self._trackers)
+
+    @property
+    def tracker_count(self) -> int:
+        return len(self._trackers)
+
+    def set_reference(self, image: np.ndarray, nodes: CameraNodes) -> None:
+        """Set up the trackers of ``nodes`` on this camera's reference ``image``."""
+        self.nodes, self._trackers = nodes, []
+        self.inside = np.zeros(len(nodes.ids), dtype=bool)
+        for g in np.unique(nodes.group):
+            rows = np.flatnonzero(nodes.group == g)
+            tracker = Tracker(self.settings)
+            tracker.set_reference(image, nodes.points[rows])
+            self.inside[rows] = tracker.inside
+            self._trackers.append((rows, tracker))
+
+    def track(self, image: np.ndarray) -> NodeTrack:
+        if not self._trackers:
+            raise InputError("no gauge nodes set up for this camera")
+        n = len(self.nodes.ids)
+        u, v = np.full(n, np.nan), np.full(n, np.nan)
+        valid = np.zeros(n, dtype=bool)
+        for rows, tracker in self._trackers:
+            r = tracker.track(image)
+            u[rows], v[rows], valid[rows] = r.u, r.v, r.valid
+        return NodeTrack(self.nodes.ids, self.nodes.points, u, v, valid)
+
+
 class FastGauges:
     """Point gauges at the camera rate on a subset of the grid."""
 
@@ -55,17 +133,20 @@ class FastGauges:
         self.gauges: list[GaugeDefinition] = []
         self.grid: GaugeGrid | None = None  # over the subset
         self.nodes = np.zeros(0, dtype=np.int64)  # full-grid ids of the subset
-        self._trackers: list[tuple[np.ndarray, Tracker, Tracker]] = []  # subset rows, L, R
+        self.selection: dict[str, CameraNodes] = {}
+        self.cameras: dict[str, CameraGaugeTracker] = {}  # in-process tracking (``track``)
         self._recon: StereoReconstructor | None = None
         self._frame: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def ready(self) -> bool:
-        return bool(self._trackers)
+        return self._recon is not None
 
-    def set_reference(self, ref: FastReference, gauges: list[GaugeDefinition]) -> list[str]:
-        """Select and set up the nodes of ``gauges`` (the fast kinds; others are skipped);
-        returns the problems of the gauges that cannot be measured (and are left out)."""
+    def set_reference(self, ref: FastReference, gauges: list[GaugeDefinition], *,
+                      trackers: bool = True) -> list[str]:
+        """Select the nodes of ``gauges`` (the fast kinds; others are skipped) and, with
+        ``trackers``, set up their tracking in this process (``track``); returns the problems
+        of the gauges that cannot be measured (and are left out)."""
         ok = ref.valid & np.all(np.isfinite(ref.left_px), axis=1) & np.all(
             np.isfinite(ref.right_px), axis=1)
         full = StereoReconstructor(ref.rig, output_frame="specimen",
@@ -87,18 +168,21 @@ class FastGauges:
             parts += [set(grid.neighbours(point, d.frame).tolist()) for point in d.array]
         self.gauges = chosen
         self.nodes = np.array(sorted(set().union(*parts)), dtype=np.int64)
-        self._trackers, self.grid = [], None
+        self.selection, self.cameras, self.grid, self._recon = {}, {}, None, None
         if not len(self.nodes):
             return problems
         sub = self.nodes
-        inside = np.zeros(len(sub), dtype=bool)
-        for group in _groups(_merged(parts), MAX_PART_SEEDINGS, ref.left_px, (w, h)):
-            rows = np.searchsorted(sub, sorted(group))
-            left, right = Tracker(self.settings), Tracker(self.settings)
-            left.set_reference(ref.left_image, ref.left_px[sub[rows]])
-            right.set_reference(ref.right_image, ref.right_px[sub[rows]])
-            inside[rows] = left.inside & right.inside
-            self._trackers.append((rows, left, right))
+        group = np.zeros(len(sub), dtype=np.int64)
+        for g, members in enumerate(_groups(_merged(parts), MAX_PART_SEEDINGS, ref.left_px)):
+            group[np.searchsorted(sub, sorted(members))] = g
+        self.selection = {"left": CameraNodes(sub, ref.left_px[sub], group),
+                          "right": CameraNodes(sub, ref.right_px[sub], group)}
+        inside = np.ones(len(sub), dtype=bool)
+        if trackers:
+            for camera, image in zip(CAMERAS, (ref.left_image, ref.right_image), strict=True):
+                self.cameras[camera] = CameraGaugeTracker(self.settings)
+                self.cameras[camera].set_reference(image, self.selection[camera])
+                inside &= self.cameras[camera].inside
         self._recon = StereoReconstructor(ref.rig, output_frame="left_camera_optical_frame",
                                           max_reprojection_px=self.max_reprojection_px)
         self._recon.set_reference(ref.left_px[sub], ref.right_px[sub])
@@ -107,18 +191,19 @@ class FastGauges:
         return problems
 
     def track(self, left_image: np.ndarray, right_image: np.ndarray) -> list[GaugeValue]:
-        """The fast gauges at one stereo pair."""
-        if not self._trackers:
+        """The fast gauges at one stereo pair, both cameras tracked here."""
+        if not self.cameras:
             raise InputError("no fast gauges set up (no reference, or no point gauge)")
-        n = len(self.nodes)
-        left_px, right_px = np.full((n, 2), np.nan), np.full((n, 2), np.nan)
-        valid = np.zeros(n, dtype=bool)
-        for rows, left, right in self._trackers:
-            lt, rt = left.track(left_image), right.track(right_image)
-            left_px[rows] = np.c_[lt.points[:, 0] + lt.u, lt.points[:, 1] + lt.v]
-            right_px[rows] = np.c_[rt.points[:, 0] + rt.u, rt.points[:, 1] + rt.v]
-            valid[rows] = lt.valid & rt.valid
-        valid &= self.grid.valid
+        return self.evaluate(self.cameras["left"].track(left_image),
+                             self.cameras["right"].track(right_image))
+
+    def evaluate(self, left: NodeTrack, right: NodeTrack) -> list[GaugeValue]:
+        """The fast gauges from both cameras' tracks of one pair (``CameraGaugeTracker``)."""
+        if not self.ready:
+            raise InputError("no fast gauges set up (no reference, or no point gauge)")
+        left_px, lv = self._rows(left, "left")
+        right_px, rv = self._rows(right, "right")
+        valid = lv & rv & self.grid.valid
         res = self._recon.update(np.nan_to_num(left_px), np.nan_to_num(right_px), valid)
         R, origin = self._frame
         xyz = to_frame(res.xyz, R, origin)
@@ -126,6 +211,27 @@ class FastGauges:
         pair = PairFields(xyz - d, d, res.valid)
         return [evaluate(g, self.grid, pair) for g in self.gauges]
 
+    def _rows(self, track: NodeTrack, camera: str) -> tuple[np.ndarray, np.ndarray]:
+        """The track's current pixels and valid in the order of ``nodes``; InputError when it
+        belongs to another selection or reference (ids missing, other reference pixels)."""
+        want = self.selection[camera]
+        ids = np.asarray(track.ids, dtype=np.int64)
+        order = np.argsort(ids)
+        at = np.searchsorted(ids[order], want.ids)
+        found = at < len(ids)
+        found[found] = ids[order][at[found]] == want.ids[found]
+        if not found.all():
+            raise InputError(f"the {camera} gauge track lacks {int((~found).sum())} of the "
+                             f"{len(want.ids)} selected nodes (another selection)")
+        rows = order[at]
+        valid = np.asarray(track.valid, dtype=bool)[rows]
+        points = np.asarray(track.points, dtype=np.float64)[rows]
+        shift = np.abs(points[valid] - want.points[valid])
+        if shift.size and shift.max() > SAME_POINT_PX:
+            raise InputError(f"the {camera} gauge track's reference pixels differ from the "
+                             f"selection's by up to {shift.max():.3g} px (another reference)")
+        px = np.c_[want.points[:, 0] + track.u[rows], want.points[:, 1] + track.v[rows]]
+        return np.where(valid[:, None], px, np.nan), valid
 
 def _merged(parts: list[set[int]]) -> list[set[int]]:
     """Node sets that share a node joined (two gauges' ends at one place track as one part)."""
@@ -139,16 +245,10 @@ def _merged(parts: list[set[int]]) -> list[set[int]]:
     return out
 
 
-def _groups(parts: list[set[int]], size: int, px: np.ndarray, image_size: tuple[int, int],
-            cells: int = GROUP_CELLS) -> list[set[int]]:
-    """Parts in groups of at most ``size`` (a tracker's cold start seeds each part), the parts
-    of one cell of a ``cells`` x ``cells`` division of the image together: a tracker prepares
-    the image over the bounding box of its points, so a compact group costs a small box."""
-    w, h = image_size
-    by_cell: dict[tuple[int, int], list[set[int]]] = {}
-    for p in parts:
-        cx, cy = np.nanmean(px[sorted(p)], axis=0)
-        cell = (min(cells - 1, int(cy * cells / h)), min(cells - 1, int(cx * cells / w)))
-        by_cell.setdefault(cell, []).append(p)
-    return [set().union(*group[i:i + size]) for _, group in sorted(by_cell.items())
-            for i in range(0, len(group), size)]
+def _groups(parts: list[set[int]], size: int, px: np.ndarray) -> list[set[int]]:
+    """Parts in groups of at most ``size`` (a tracker's cold start seeds each part), in
+    reading order of their centres so that a group's parts lie near each other."""
+    centres = [np.nanmean(px[sorted(p)], axis=0) for p in parts]
+    order = sorted(range(len(parts)), key=lambda i: (centres[i][1], centres[i][0]))
+    ordered = [parts[i] for i in order]
+    return [set().union(*ordered[i:i + size]) for i in range(0, len(ordered), size)]

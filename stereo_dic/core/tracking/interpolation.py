@@ -181,6 +181,30 @@ def prepare_image(image: np.ndarray, interpolation: str = "bspline", *,
     return PreparedImage(coef, x0, y0, mode, (h, w))
 
 
+def prepare_regions(image: np.ndarray, interpolation: str,
+                    regions: list[tuple[int, int, int, int]]) -> PreparedImage:
+    """``prepare_image`` over several rectangles at once: one coefficient array over their
+    bounding box, filled only inside the rectangles (each prefiltered with its own margin,
+    so it holds what the whole image's prefilter gives there), zero between them. For points
+    in a few separate places (the gauges' nodes): the bounding box alone would prefilter the
+    empty space between them."""
+    img = _as_image(image)
+    h, w = img.shape
+    clipped = [(max(0, x0), max(0, y0), min(w, x1), min(h, y1)) for x0, y0, x1, y1 in regions]
+    clipped = [r for r in clipped if r[2] > r[0] and r[3] > r[1]]
+    if len(clipped) < 2:
+        return prepare_image(img, interpolation, region=clipped[0] if clipped else None)
+    x0, y0 = min(r[0] for r in clipped), min(r[1] for r in clipped)
+    x1, y1 = max(r[2] for r in clipped), max(r[3] for r in clipped)
+    coef = np.zeros((y1 - y0, x1 - x0), dtype=np.float32)  # lazily zeroed pages: cheap
+    for rx0, ry0, rx1, ry1 in clipped:
+        part = prepare_image(img, interpolation, region=(rx0, ry0, rx1, ry1))
+        # only the rectangle itself: its margin is mirrored, not the image's
+        coef[ry0 - y0:ry1 - y0, rx0 - x0:rx1 - x0] = part.coef[
+            ry0 - part.y0:ry1 - part.y0, rx0 - part.x0:rx1 - part.x0]
+    return PreparedImage(coef, x0, y0, part.mode, (h, w))
+
+
 def node_gradients(prepared: PreparedImage) -> tuple[np.ndarray, np.ndarray]:
     """(d/dx, d/dy) of the interpolant at the integer pixels of ``prepared``, float32.
 

@@ -30,7 +30,12 @@ from stereo_dic.core.tracking.grid import (
     roi_mask,
     subsets_inside,
 )
-from stereo_dic.core.tracking.interpolation import INTERPOLATIONS, node_gradients, prepare_image
+from stereo_dic.core.tracking.interpolation import (
+    INTERPOLATIONS,
+    node_gradients,
+    prepare_image,
+    prepare_regions,
+)
 from stereo_dic.core.tracking.pattern import estimate_noise, gradients
 from stereo_dic.errors import InputError, TrackingError
 
@@ -51,6 +56,9 @@ PREDICTION_TOL = 0.01
 # Grid spacing at or below subset_size / DENSE_SPACING: neighbouring subsets share >= 2/3 of
 # their pixels, and a warm frame is solved coarse to fine from the neighbours.
 DENSE_SPACING = 3.0
+# Prefilter each connected part's box instead of the bounding box of all when their boxes
+# cover less than this fraction of it (the gap between them is not worth filtering).
+SPARSE_PREPARE = 0.5
 SOLVERS = ("icgn", "lm")
 SMOOTHING = ("auto", "on", "off")
 # 'auto' smoothing: on when the reference image's noise std (core.tracking.pattern.estimate_noise)
@@ -742,7 +750,9 @@ class Tracker:
 
     def _prepare(self, img: np.ndarray, guess: np.ndarray, which: np.ndarray, *,
                  extra: int = 0):
-        """Coefficients over the bounding box of where the subsets are expected to land."""
+        """Coefficients over the bounding box of where the subsets are expected to land; over
+        each connected part's box alone when those cover much less (points in a few separate
+        places, e.g. gauges' nodes)."""
         s = self.settings
         sub = self._subsets
         if not which.any():
@@ -751,8 +761,12 @@ class Tracker:
         cy = sub.cy[which] + guess[which, 6]
         grad = np.abs(guess[which][:, [1, 2, 7, 8]]).max(initial=0.0)
         reach = sub.half * (1.0 + grad) + s.target_margin + 3 + extra
-        region = (int(math.floor(cx.min() - reach)), int(math.floor(cy.min() - reach)),
-                  int(math.ceil(cx.max() + reach)) + 1, int(math.ceil(cy.max() + reach)) + 1)
+        region = _box(cx, cy, reach)
+        parts = self._components[which]
+        if parts.min(initial=0) >= 0 and parts.max(initial=0) > 0:
+            boxes = [_box(cx[parts == p], cy[parts == p], reach) for p in np.unique(parts)]
+            if sum(_area(b) for b in boxes) < SPARSE_PREPARE * _area(region):
+                return prepare_regions(img, s.interpolation, boxes)
         return prepare_image(img, s.interpolation, region=region)
 
     def _finish(self, sol: seeding.Solution, reseeded: bool, img: np.ndarray) -> TrackResult:
@@ -844,6 +858,16 @@ class Tracker:
         self._reset_prediction()
         self._frames_since_update = 0
         self.reference_count += 1
+
+
+def _box(cx: np.ndarray, cy: np.ndarray, reach: float) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1), exclusive ends: the points' bounding box grown by ``reach``."""
+    return (int(math.floor(cx.min() - reach)), int(math.floor(cy.min() - reach)),
+            int(math.ceil(cx.max() + reach)) + 1, int(math.ceil(cy.max() + reach)) + 1)
+
+
+def _area(box: tuple[int, int, int, int]) -> int:
+    return (box[2] - box[0]) * (box[3] - box[1])
 
 
 def _check_image(image: np.ndarray) -> np.ndarray:

@@ -1,0 +1,148 @@
+"""The fast gauges' per-camera part inside a tracker node (docs/gauges.md#the-fast-path).
+
+A tracker node with ``gauge_tracking: true`` (``stereo-dic run --fast-gauges`` sets it on
+the first tile of each camera) tracks, in EVERY image it receives, the few grid nodes the
+gauges need (``<camera>/dic/gauge_nodes``, latched by the gauges fast node) and publishes
+``<camera>/dic/gauge_track`` (PointCloud2: x, y = reference pixel, u, v, valid, id), stamped
+like the image. It works on a thread of its own (``GaugeTracking.worker``): the image is
+already in this process, the full-field frame on the node's worker does not delay it (the
+numba kernels release the GIL) and a frame still waiting is replaced by the next (counted as
+``dropped_gauge_busy``). The tracker node calls it from three places: ``reference_image``,
+``image`` and ``close``.
+"""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+from sensor_msgs.msg import Image, PointCloud2
+
+from stereo_dic.core.gauges.fast import CameraGaugeTracker, CameraNodes, NodeTrack
+from stereo_dic.errors import InputError
+from stereo_dic.nodes import clouds
+from stereo_dic.nodes.common import LATCHED_QOS, RESULT_QOS, now_s
+from stereo_dic.nodes.parameters import ParamSpec
+from stereo_dic.nodes.worker import Worker
+from stereo_dic.ros import topics
+from stereo_dic.ros.image import image_to_gray, stamp_to_ns
+
+NODE_FIELDS = ("x", "y", "group")
+#: the interpreter's thread switch interval in a process that tracks gauges (s): a thread
+#: waiting for the GIL waits up to this long for the full field's Python parts (default 5 ms)
+SWITCH_INTERVAL_S = 0.0005
+
+
+def nodes_topic(camera: str) -> str:
+    """The nodes a camera tracks for the fast gauges (latched, from the gauges fast node)."""
+    return f"{camera}/dic/gauge_nodes"
+
+
+def track_topic(camera: str) -> str:
+    """One camera's gauge nodes in each of its images (from its tracker node)."""
+    return f"{camera}/dic/gauge_track"
+
+
+def parameter_spec() -> ParamSpec:
+    return ParamSpec("gauge_tracking", False, "stereo: also track the gauges fast node's "
+                     f"nodes ({nodes_topic('<camera>')}) in every image and publish "
+                     f"{track_topic('<camera>')} (docs/gauges.md#the-fast-path)",
+                     read_only=True)
+
+
+def nodes_message(stamp, frame_id: str, nodes: CameraNodes) -> PointCloud2:
+    n = len(nodes.ids)
+    return clouds.make(stamp, frame_id, (1, n), {"x": nodes.points[:, 0],
+                                                 "y": nodes.points[:, 1],
+                                                 "group": nodes.group}, np.ones(n, bool),
+                       nodes.ids)
+
+
+def read_nodes(msg: PointCloud2) -> CameraNodes:
+    a, _ = clouds.read(msg, NODE_FIELDS)
+    ok = a["valid"]
+    return CameraNodes(a["id"][ok], np.c_[a["x"], a["y"]][ok], a["group"][ok].astype(np.int64))
+
+
+def track_message(stamp, frame_id: str, track: NodeTrack) -> PointCloud2:
+    return clouds.make(stamp, frame_id, (1, len(track.ids)), {
+        "x": track.points[:, 0], "y": track.points[:, 1], "u": track.u, "v": track.v},
+        track.valid, track.ids)
+
+
+def read_track(msg: PointCloud2) -> NodeTrack:
+    a, _ = clouds.read(msg, ("x", "y", "u", "v"))
+    return NodeTrack(a["id"], np.c_[a["x"], a["y"]], a["u"], a["v"], a["valid"])
+
+
+class GaugeTracking:
+    """The gauge nodes of one camera, tracked in each image on a thread of their own."""
+
+    def __init__(self, node, camera: str) -> None:
+        self.node, self.camera = node, camera
+        self.core = CameraGaugeTracker(node.settings())
+        self.worker = Worker(node)
+        self._reference: Image | None = None
+        self._nodes: PointCloud2 | None = None
+        self._set_up_ns: int | None = None  # the reference stamp the core is set up for
+        node.add_input(nodes_topic(camera), PointCloud2, self.on_nodes, LATCHED_QOS)
+        node.add_output(track_topic(camera), PointCloud2, RESULT_QOS)
+        if node.bus is None:
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
+
+    # ------------------------------------------------------------ executor thread
+    def reference_image(self, msg: Image) -> None:
+        """The stereo node's reference image of this camera (a new one stops the tracking
+        until the fast node's nodes of that reference come)."""
+        self._reference = msg
+        self._try_set_up()
+
+    def on_nodes(self, msg: PointCloud2) -> None:
+        self._nodes = msg
+        self._try_set_up()
+
+    def image(self, msg: Image) -> None:
+        """Every image of the camera (already checked by the tracker node)."""
+        if self._set_up_ns is None or stamp_to_ns(msg.header.stamp) <= self._set_up_ns:
+            return
+        self._submit("gauge_track", lambda: self._track(msg), lane="gauge_track",
+                     dropped=lambda: self.node.health.dropped(cause="gauge_busy"))
+
+    def close(self) -> None:
+        self.worker.close()
+
+    def _try_set_up(self) -> None:
+        ref, nodes = self._reference, self._nodes
+        if ref is None or nodes is None:
+            return
+        stamp = stamp_to_ns(ref.header.stamp)
+        if stamp_to_ns(nodes.header.stamp) != stamp:
+            self._set_up_ns = None  # nodes of another reference: wait for this one's
+            return
+        self._set_up_ns = None
+        self._submit("gauge_set_up", lambda: self._set_up(ref, nodes, stamp))
+
+    def _submit(self, what: str, work, **kw) -> None:
+        if self.node.bus is not None:  # offline: at once, in order (as the node's worker)
+            try:
+                work()
+            except InputError as exc:
+                self.node.job_failed(what, exc)
+            return
+        self.worker.submit(what, work, **kw)
+
+    # ------------------------------------------------------------ gauge thread
+    def _set_up(self, ref: Image, nodes: PointCloud2, stamp: int) -> None:
+        t0 = now_s()
+        selection = read_nodes(nodes)
+        self.core.set_reference(image_to_gray(ref), selection)
+        self._set_up_ns = stamp
+        self.node.get_logger().info(
+            f"gauge tracking: {len(selection.ids)} nodes in {self.core.tracker_count} "
+            f"groups, set up in {now_s() - t0:.2f} s")
+
+    def _track(self, msg: Image) -> None:
+        if self._set_up_ns is None:
+            return
+        track = self.core.track(image_to_gray(msg))
+        frame_id = msg.header.frame_id or topics.frame(self.camera)
+        self.node.emit(track_topic(self.camera), track_message(msg.header.stamp, frame_id, track))
