@@ -5,19 +5,21 @@ the first tile of each camera) tracks, in EVERY image it receives, the few grid 
 gauges need (``<camera>/dic/gauge_nodes``, latched by the gauges fast node) and publishes
 ``<camera>/dic/gauge_track`` (PointCloud2: x, y = reference pixel, u, v, valid, id), stamped
 like the image. It works on a thread of its own (``GaugeTracking.worker``): the image is
-already in this process, the full-field frame on the node's worker does not delay it (the
-numba kernels release the GIL) and a frame still waiting is replaced by the next (counted as
-``dropped_gauge_busy``). The tracker node calls it from three places: ``reference_image``,
-``image`` and ``close``.
+already in this process, a frame still waiting is replaced by the next (counted as
+``dropped_gauge_busy``), and the full-field frame on the node's worker delays it little: its
+kernels run on its own thread (``parallel.serial``), not queued in the kernel pool behind the
+full field's pieces, and the full field's worker and pool threads run at niceness
+``FULL_FIELD_NICE`` (the numba kernels release the GIL; benchmarks/gauges.py measures each
+choice). The tracker node calls it from three places: ``reference_image``, ``image`` and
+``close``.
 """
 from __future__ import annotations
-
-import sys
 
 import numpy as np
 from sensor_msgs.msg import Image, PointCloud2
 
 from stereo_dic.core.gauges.fast import CameraGaugeTracker, CameraNodes, NodeTrack
+from stereo_dic.core.tracking import parallel
 from stereo_dic.errors import InputError
 from stereo_dic.nodes import clouds
 from stereo_dic.nodes.common import LATCHED_QOS, RESULT_QOS, now_s
@@ -27,9 +29,9 @@ from stereo_dic.ros import topics
 from stereo_dic.ros.image import image_to_gray, stamp_to_ns
 
 NODE_FIELDS = ("x", "y", "group")
-#: the interpreter's thread switch interval in a process that tracks gauges (s): a thread
-#: waiting for the GIL waits up to this long for the full field's Python parts (default 5 ms)
-SWITCH_INTERVAL_S = 0.0005
+#: niceness of the full field's threads in a tracker node that tracks gauges: the gauge
+#: thread answers first, the full field drops pairs by itself when the cores are short
+FULL_FIELD_NICE = 10
 
 
 def nodes_topic(camera: str) -> str:
@@ -86,8 +88,10 @@ class GaugeTracking:
         self._set_up_ns: int | None = None  # the reference stamp the core is set up for
         node.add_input(nodes_topic(camera), PointCloud2, self.on_nodes, LATCHED_QOS)
         node.add_output(track_topic(camera), PointCloud2, RESULT_QOS)
-        if node.bus is None:
-            sys.setswitchinterval(SWITCH_INTERVAL_S)
+        if node.bus is None:  # live: the full field's threads below this one
+            parallel.lower_pool_priority(FULL_FIELD_NICE)
+            node.worker.submit("priority", lambda: parallel.lower_thread_priority(
+                FULL_FIELD_NICE))
 
     # ------------------------------------------------------------ executor thread
     def reference_image(self, msg: Image) -> None:

@@ -23,6 +23,7 @@ the strain field: they stay on the full-field path.
 """
 from __future__ import annotations
 
+from contextlib import nullcontext
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +33,7 @@ from stereo_dic.core.gauges.evaluate import GaugeValue, PairFields, evaluate
 from stereo_dic.core.gauges.grid import GaugeGrid
 from stereo_dic.core.stereo.camera import StereoRig
 from stereo_dic.core.stereo.triangulation import StereoReconstructor, to_frame
+from stereo_dic.core.tracking import parallel
 from stereo_dic.core.tracking.seeding import MAX_PART_SEEDINGS
 from stereo_dic.core.tracking.tracker import Tracker, TrackerSettings
 from stereo_dic.errors import InputError
@@ -84,10 +86,13 @@ class NodeTrack:
 
 
 class CameraGaugeTracker:
-    """One camera's part of the fast path: its selected nodes, one ``Tracker`` per group."""
+    """One camera's part of the fast path: its selected nodes, one ``Tracker`` per group.
+    ``serial``: its kernels on the calling thread (``parallel.serial``: a few hundred points
+    gain nothing from the kernel pool, and must not queue there behind a full-field frame)."""
 
-    def __init__(self, settings: TrackerSettings | None = None) -> None:
+    def __init__(self, settings: TrackerSettings | None = None, *, serial: bool = True) -> None:
         self.settings = settings or TrackerSettings()
+        self.serial = serial
         self.nodes: CameraNodes | None = None
         self._trackers: list[tuple[np.ndarray, Tracker]] = []  # rows of nodes, tracker
         self.inside = np.zeros(0, dtype=bool)
@@ -117,9 +122,10 @@ class CameraGaugeTracker:
         n = len(self.nodes.ids)
         u, v = np.full(n, np.nan), np.full(n, np.nan)
         valid = np.zeros(n, dtype=bool)
-        for rows, tracker in self._trackers:
-            r = tracker.track(image)
-            u[rows], v[rows], valid[rows] = r.u, r.v, r.valid
+        with parallel.serial() if self.serial else nullcontext():
+            for rows, tracker in self._trackers:
+                r = tracker.track(image)
+                u[rows], v[rows], valid[rows] = r.u, r.v, r.valid
         return NodeTrack(self.nodes.ids, self.nodes.points, u, v, valid)
 
 
@@ -127,8 +133,9 @@ class FastGauges:
     """Point gauges at the camera rate on a subset of the grid."""
 
     def __init__(self, settings: TrackerSettings | None = None, *,
-                 max_reprojection_px: float | None = 2.0) -> None:
+                 max_reprojection_px: float | None = 2.0, serial: bool = True) -> None:
         self.settings = settings or TrackerSettings()
+        self.serial = serial  # in-process tracking: CameraGaugeTracker's
         self.max_reprojection_px = max_reprojection_px
         self.gauges: list[GaugeDefinition] = []
         self.grid: GaugeGrid | None = None  # over the subset
@@ -180,7 +187,7 @@ class FastGauges:
         inside = np.ones(len(sub), dtype=bool)
         if trackers:
             for camera, image in zip(CAMERAS, (ref.left_image, ref.right_image), strict=True):
-                self.cameras[camera] = CameraGaugeTracker(self.settings)
+                self.cameras[camera] = CameraGaugeTracker(self.settings, serial=self.serial)
                 self.cameras[camera].set_reference(image, self.selection[camera])
                 inside &= self.cameras[camera].inside
         self._recon = StereoReconstructor(ref.rig, output_frame="left_camera_optical_frame",
