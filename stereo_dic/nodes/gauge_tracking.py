@@ -86,6 +86,7 @@ class GaugeTracking:
         self._reference: Image | None = None
         self._nodes: PointCloud2 | None = None
         self._set_up_ns: int | None = None  # the reference stamp the core is set up for
+        self._set_up_key: tuple[int, bytes] | None = None  # and the nodes message it took
         node.add_input(nodes_topic(camera), PointCloud2, self.on_nodes, LATCHED_QOS)
         node.add_output(track_topic(camera), PointCloud2, RESULT_QOS)
         if node.bus is None:  # live: the full field's threads below this one
@@ -122,7 +123,10 @@ class GaugeTracking:
         if stamp_to_ns(nodes.header.stamp) != stamp:
             self._set_up_ns = None  # nodes of another reference: wait for this one's
             return
-        self._set_up_ns = None
+        key = (stamp, bytes(nodes.data))
+        if key == self._set_up_key:
+            return  # the same nodes again (the fast node set up again): keep tracking
+        self._set_up_ns, self._set_up_key = None, key
         self._submit("gauge_set_up", lambda: self._set_up(ref, nodes, stamp))
 
     def _submit(self, what: str, work, **kw) -> None:
