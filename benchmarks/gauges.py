@@ -23,7 +23,7 @@ partners of the grid (what the stereo match gives). CPU time per pair is
 what the fast path costs whatever else runs; the live figures depend on the machine's load.
 
     .venv/bin/python benchmarks/gauges.py [--quick] [--seconds S] [--core-only]
-        [--input trackers|images|both]
+        [--input trackers|images|both] [--rate-hz HZ] [--full-points N]
 
 ``--quick``: 1224 x 1024 only. Prints tables, writes benchmarks/results/gauges.json.
 """
@@ -267,14 +267,14 @@ def beside_full_field(ref, nodes, frames, step: int, seconds: float = 5.0) -> li
             ("serial, full field at nice 10", True, before, 10)):
         sys.setswitchinterval(interval)
         with_full = nice is not None
-        parallel.lower_pool_priority(nice or 0)
+        parallel.set_pool_priority(nice or 0)
         camera = CameraGaugeTracker(serial=serial)
         camera.set_reference(ref.left_image, nodes)
         camera.track(images[0])
         stop, full_frames = threading.Event(), [0]
 
         def full_field(stop=stop, count=full_frames, nice=nice or 0) -> None:
-            parallel.lower_thread_priority(nice)
+            parallel.set_thread_priority(nice)
             while not stop.is_set():
                 full.track(images[count[0] % len(images)])
                 count[0] += 1
@@ -294,7 +294,7 @@ def beside_full_field(ref, nodes, frames, step: int, seconds: float = 5.0) -> li
         out.append({"setting": label, "gauge_ms": _percentiles_ms(wall),
                     "full_field_hz": full_frames[0] / span, "load_average": os.getloadavg()})
     sys.setswitchinterval(before)
-    parallel.lower_pool_priority(0)
+    parallel.set_pool_priority(0)
     return out
 
 
@@ -365,6 +365,8 @@ def main() -> int:
     parser.add_argument("--rate-hz", type=float, default=50.0)
     parser.add_argument("--pairs", type=int, default=40, help="core: pairs tracked per case")
     parser.add_argument("--core-only", action="store_true", help="the in-process core only")
+    parser.add_argument("--full-points", type=int, default=0, metavar="N",
+                        help="live: the full field's points per camera (default: the case's)")
     parser.add_argument("--input", choices=("trackers", "images", "both"), default="trackers",
                         help="the fast node's input (gauges_fast_node input; both: each)")
     args = parser.parse_args()
@@ -378,8 +380,8 @@ def main() -> int:
             sources = ("trackers", "images") if args.input == "both" else (args.input,)
             for size, points in cases:
                 for source in sources:
-                    results.append(run_case(size, points, args.rate_hz, args.seconds,
-                                            args.warmup, Path(tmp), source))
+                    results.append(run_case(size, args.full_points or points, args.rate_hz,
+                                            args.seconds, args.warmup, Path(tmp), source))
                     print(table(results[-1:]), flush=True)
     print(core_table(core))
     print(beside_table(core))

@@ -76,12 +76,12 @@ class DicNode(Node):
         self._diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, RESULT_QOS)
         self._diag_timer = self.create_timer(1.0, self.guard(self.publish_health, "diagnostics"))
 
-    def warm_up(self, settings, *, given_points: bool = False) -> None:
+    def warm_up(self, settings, *, given_points: bool = False, scattered: bool = False) -> None:
         """Compile (or load from cache) the tracking kernels ``settings`` use, before the node
         subscribes: compiling holds the GIL, and during a stream it would stall the executor
         until images are lost (``core.tracking.warmup``)."""
         from stereo_dic.core.tracking.warmup import warm_up
-        seconds = warm_up(settings, given_points=given_points)
+        seconds = warm_up(settings, given_points=given_points, scattered=scattered)
         if seconds > 2.0:
             self.get_logger().info(f"compiled the tracking kernels in {seconds:.0f} s (the "
                                    "first start after an install; cached from now on)")

@@ -9,9 +9,9 @@ already in this process, a frame still waiting is replaced by the next (counted 
 ``dropped_gauge_busy``), and the full-field frame on the node's worker delays it little: its
 kernels run on its own thread (``parallel.serial``), not queued in the kernel pool behind the
 full field's pieces, and the full field's worker and pool threads run at niceness
-``FULL_FIELD_NICE`` (the numba kernels release the GIL; benchmarks/gauges.py measures each
-choice). The tracker node calls it from three places: ``reference_image``, ``image`` and
-``close``.
+``FULL_FIELD_NICE``, the executor and the gauge thread at ``GAUGE_NICE`` where the system
+allows it (the numba kernels release the GIL; benchmarks/gauges.py measures each choice).
+The tracker node calls it from three places: ``reference_image``, ``image`` and ``close``.
 """
 from __future__ import annotations
 
@@ -32,6 +32,9 @@ NODE_FIELDS = ("x", "y", "group")
 #: niceness of the full field's threads in a tracker node that tracks gauges: the gauge
 #: thread answers first, the full field drops pairs by itself when the cores are short
 FULL_FIELD_NICE = 10
+#: and of the node's executor and gauge thread where the system allows it (as the fast node
+#: process: nodes/gauges_fast_node.py)
+GAUGE_NICE = -5
 
 
 def nodes_topic(camera: str) -> str:
@@ -82,6 +85,9 @@ class GaugeTracking:
     def __init__(self, node, camera: str) -> None:
         self.node, self.camera = node, camera
         self.core = CameraGaugeTracker(node.settings())
+        # the kernels of scattered seeded points (a left tracker warms only its grid's): a
+        # compile at the first set-up would hold the GIL for seconds while images arrive
+        node.warm_up(node.settings(), scattered=True)
         self.worker = Worker(node)
         self._reference: Image | None = None
         self._nodes: PointCloud2 | None = None
@@ -89,10 +95,12 @@ class GaugeTracking:
         self._set_up_key: tuple[int, bytes] | None = None  # and the nodes message it took
         node.add_input(nodes_topic(camera), PointCloud2, self.on_nodes, LATCHED_QOS)
         node.add_output(track_topic(camera), PointCloud2, RESULT_QOS)
-        if node.bus is None:  # live: the full field's threads below this one
-            parallel.lower_pool_priority(FULL_FIELD_NICE)
-            node.worker.submit("priority", lambda: parallel.lower_thread_priority(
+        if node.bus is None:  # live: the full field's threads below the gauges' path
+            parallel.set_pool_priority(FULL_FIELD_NICE)
+            node.worker.submit("priority", lambda: parallel.set_thread_priority(
                 FULL_FIELD_NICE))
+            # the executor (it receives the images) and, inheriting it, the gauge thread
+            parallel.set_thread_priority(GAUGE_NICE)
 
     # ------------------------------------------------------------ executor thread
     def reference_image(self, msg: Image) -> None:

@@ -80,7 +80,7 @@ class GaugesFastNode(DicNode):
         self.fast = FastGauges()
         self.from_images = self.params["input"] == "images"
         if self.from_images:  # before subscribing (docs/live.md)
-            self.warm_up(self.fast.settings, given_points=True)
+            self.warm_up(self.fast.settings, scattered=True)
         triangulation.warm_up()
         self._latched: dict[str, object] = {}
         self._grid_tiles: dict[int, dict] = {}  # id -> (x, y) of the left grid
@@ -166,10 +166,11 @@ class GaugesFastNode(DicNode):
         for p in self._problems:
             self.notice(f"fast path: {p}")
         if not self.from_images and self.fast.ready:
-            stamp = L["seeds"].header.stamp
-            for camera in CAMERAS:
+            for camera in CAMERAS:  # stamped as that camera's reference image (a pair's
+                # stamps may differ by up to sync_slop): its tracker checks it
                 self.emit(gauge_tracking.nodes_topic(camera), gauge_tracking.nodes_message(
-                    stamp, topics.frame(camera), self.fast.selection[camera]))
+                    L[f"{camera}_reference"].header.stamp, topics.frame(camera),
+                    self.fast.selection[camera]))
         self.get_logger().info(f"fast path: {len(self.fast.gauges)} gauges on "
                                f"{len(self.fast.nodes)} grid nodes, set up in "
                                f"{now_s() - t0:.2f} s")

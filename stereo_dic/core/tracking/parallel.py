@@ -30,9 +30,9 @@ def threads() -> int:
     return max(1, numba.config.NUMBA_NUM_THREADS)
 
 
-def lower_pool_priority(nice: int) -> None:
-    """Run the pool's threads at niceness ``nice`` (Linux: per thread; elsewhere nothing):
-    below a thread of the same process that must answer first (the fast gauges' thread of a
+def set_pool_priority(nice: int) -> None:
+    """Run the pool's threads at niceness ``nice`` (Linux: per thread; elsewhere nothing),
+    e.g. below a thread of the same process that must answer first (the fast gauges' thread of a
     tracker node, whose kernels run ``serial``)."""
     global _POOL, _POOL_NICE
     _POOL_NICE = int(nice)
@@ -41,8 +41,9 @@ def lower_pool_priority(nice: int) -> None:
         _POOL = None
 
 
-def lower_thread_priority(nice: int) -> None:
-    """The calling thread at niceness ``nice`` where the system allows it."""
+def set_thread_priority(nice: int) -> None:
+    """The calling thread at niceness ``nice`` where the system allows it (below 0 needs
+    the privilege; threads it starts later inherit it)."""
     import os
     try:
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
@@ -74,7 +75,7 @@ def run_parallel(fn, jobs: list[tuple]) -> None:
         return
     if _POOL is None:
         _POOL = ThreadPoolExecutor(max_workers=threads(), thread_name_prefix="stereo_dic_dic",
-                                   initializer=lower_thread_priority, initargs=(_POOL_NICE,))
+                                   initializer=set_thread_priority, initargs=(_POOL_NICE,))
     for f in [_POOL.submit(fn, *args) for args in jobs]:
         f.result()
 

@@ -46,14 +46,29 @@ def speckle_pair(size: int, dtype: type = np.uint8, *, shift: float = 0.3,
     return tuple((10 + (img - lo) / (hi - lo) * top).astype(dtype) for img in images)
 
 
+def _warm_scattered(s: TrackerSettings, dtype: type, size: int) -> None:
+    """Two clusters of 3 x 3 points far apart (two parts of the 6-nearest-neighbour graph,
+    each prepared in its own box), a cold start over the parts, then a warm frame."""
+    size = 3 * size
+    reference, moved = speckle_pair(size, dtype)
+    m = s.subset_size + s.target_margin + 4
+    points = np.array([(c + dx, c + dy) for c in (m, size - m - 12) for dx in (0, 6, 12)
+                       for dy in (0, 6, 12)], dtype=np.float64)
+    tracker = Tracker(s)
+    tracker.set_reference(reference, points)
+    tracker.track(moved)
+    tracker.track(moved)
+
+
 def warm_up(settings: TrackerSettings, *, dtypes: Iterable[type] = CAMERA_DTYPES,
-            given_points: bool = False) -> float:
+            given_points: bool = False, scattered: bool = False) -> float:
     """Run ``settings``' tracker once per image type on a synthetic pair; returns the seconds
     (0 when this process has run the same warm-up already: compiled kernels stay compiled).
 
     ``given_points``: also the path of a tracker handed points, a grid shape and initial warps
-    (the right camera's seeds, the stereo matching) besides its own grid."""
-    key = (settings, tuple(dtypes), given_points)
+    (the right camera's seeds, the stereo matching) besides its own grid. ``scattered``: also
+    points in separate clusters without a grid, seeded (the fast gauges' nodes)."""
+    key = (settings, tuple(dtypes), given_points, scattered)
     if key in _WARMED:
         return 0.0
     t0 = time.perf_counter()
@@ -71,5 +86,7 @@ def warm_up(settings: TrackerSettings, *, dtypes: Iterable[type] = CAMERA_DTYPES
             tracker = Tracker(s)
             tracker.set_reference(reference, points, grid_shape=shape, initial_guess=guess)
             tracker.track(moved)
+        if scattered:
+            _warm_scattered(s, dtype, size)
     _WARMED.add(key)
     return time.perf_counter() - t0
