@@ -8,9 +8,9 @@ like the image. It works on a thread of its own (``GaugeTracking.worker``): the 
 already in this process, a frame still waiting is replaced by the next (counted as
 ``dropped_gauge_busy``), and the full-field frame on the node's worker delays it little: its
 kernels run on its own thread (``parallel.serial``), not queued in the kernel pool behind the
-full field's pieces, and the full field's worker and pool threads run at niceness
-``FULL_FIELD_NICE``, the executor and the gauge thread at ``GAUGE_NICE`` where the system
-allows it (the numba kernels release the GIL; benchmarks/gauges.py measures each choice).
+full field's pieces, and the kernel pool's threads (the full field's, outside the GIL) run at
+niceness ``FULL_FIELD_NICE``, the executor and the gauge thread at ``GAUGE_NICE`` where the
+system allows it (the numba kernels release the GIL; benchmarks/gauges.py measures each choice).
 The tracker node calls it from three places: ``reference_image``, ``image`` and ``close``.
 """
 from __future__ import annotations
@@ -29,8 +29,9 @@ from stereo_dic.ros import topics
 from stereo_dic.ros.image import image_to_gray, stamp_to_ns
 
 NODE_FIELDS = ("x", "y", "group")
-#: niceness of the full field's threads in a tracker node that tracks gauges: the gauge
-#: thread answers first, the full field drops pairs by itself when the cores are short
+#: niceness of the kernel pool (the full field's kernels) in a tracker node that tracks
+#: gauges: the gauge thread answers first, the full field drops pairs by itself when the
+#: cores are short
 FULL_FIELD_NICE = 10
 #: and of the node's executor and gauge thread where the system allows it (as the fast node
 #: process: nodes/gauges_fast_node.py)
@@ -95,10 +96,9 @@ class GaugeTracking:
         self._set_up_key: tuple[int, bytes] | None = None  # and the nodes message it took
         node.add_input(nodes_topic(camera), PointCloud2, self.on_nodes, LATCHED_QOS)
         node.add_output(track_topic(camera), PointCloud2, RESULT_QOS)
-        if node.bus is None:  # live: the full field's threads below the gauges' path
+        if node.bus is None:  # live: the full field's kernels below the gauges' path (not
+            # its worker: a thread that holds the GIL must not wait for a core)
             parallel.set_pool_priority(FULL_FIELD_NICE)
-            node.worker.submit("priority", lambda: parallel.set_thread_priority(
-                FULL_FIELD_NICE))
             # the executor (it receives the images) and, inheriting it, the gauge thread
             parallel.set_thread_priority(GAUGE_NICE)
 
