@@ -23,9 +23,10 @@ partners of the grid (what the stereo match gives). CPU time per pair is
 what the fast path costs whatever else runs; the live figures depend on the machine's load.
 
     .venv/bin/python benchmarks/gauges.py [--quick] [--seconds S] [--core-only]
-        [--input trackers|images|both] [--rate-hz HZ] [--full-points N]
+        [--input trackers|images|both] [--rate-hz HZ [HZ ...]] [--full-points N]
 
-``--quick``: 1224 x 1024 only. Prints tables, writes benchmarks/results/gauges.json.
+``--quick``: 1224 x 1024 only. Prints tables, writes benchmarks/results/gauges.json (or
+``--out``).
 """
 from __future__ import annotations
 
@@ -142,6 +143,8 @@ def run_case(size: tuple[int, int], points: int, rate_hz: float, seconds: float,
     full = [s for s in steady if s in got.points]
     fast_diag = next((v for k, v in got.diagnostics.items() if k.endswith("/gauges_fast_node")),
                      {})
+    gauge_busy = {k.rsplit("/", 1)[1]: v.get("dropped_gauge_busy", "0")
+                  for k, v in got.diagnostics.items() if k.endswith("_tracker")}
     return {
         "image": f"{width}x{height}", "points_per_camera": n_points, "gauges": 8,
         "camera_rate_hz": rate_hz, "seconds": seconds, "steady_pairs": len(steady),
@@ -154,6 +157,7 @@ def run_case(size: tuple[int, int], points: int, rate_hz: float, seconds: float,
         "fast_valid_fraction": float(np.mean(fast_valid)) if fast_valid else float("nan"),
         "fast_node": {k: v for k, v in fast_diag.items() if k.startswith(("dropped", "frames",
                                                                           "processing"))},
+        "trackers_dropped_gauge_busy": gauge_busy,
         "cpu_cores": {k: round((cpu1[k] - cpu0[k]) / (t_end - t0), 3) for k in cpu0},
         "load_average_before": load_before,
         "load_average_after": os.getloadavg(),
@@ -362,9 +366,11 @@ def main() -> int:
     parser.add_argument("--quick", action="store_true", help="1224 x 1024 only")
     parser.add_argument("--seconds", type=float, default=25.0)
     parser.add_argument("--warmup", type=float, default=4.0)
-    parser.add_argument("--rate-hz", type=float, default=50.0)
+    parser.add_argument("--rate-hz", type=float, nargs="+", default=[50.0],
+                        help="camera rate(s) of the live runs")
     parser.add_argument("--pairs", type=int, default=40, help="core: pairs tracked per case")
     parser.add_argument("--core-only", action="store_true", help="the in-process core only")
+    parser.add_argument("--out", type=Path, default=RESULTS, help="the JSON written")
     parser.add_argument("--full-points", type=int, default=0, metavar="N",
                         help="live: the full field's points per camera (default: the case's)")
     parser.add_argument("--input", choices=("trackers", "images", "both"), default="trackers",
@@ -379,16 +385,17 @@ def main() -> int:
         with tempfile.TemporaryDirectory(prefix="gauges_bench_") as tmp:
             sources = ("trackers", "images") if args.input == "both" else (args.input,)
             for size, points in cases:
-                for source in sources:
-                    results.append(run_case(size, args.full_points or points, args.rate_hz,
-                                            args.seconds, args.warmup, Path(tmp), source))
-                    print(table(results[-1:]), flush=True)
+                for rate in args.rate_hz:
+                    for source in sources:
+                        results.append(run_case(size, args.full_points or points, rate,
+                                                args.seconds, args.warmup, Path(tmp), source))
+                        print(table(results[-1:]), flush=True)
     print(core_table(core))
     print(beside_table(core))
     if results:
         print(table(results))
         print(cpu_table(results))
-    RESULTS.write_text(json.dumps({"core": core, "cases": results, "command": " ".join(sys.argv),
+    args.out.write_text(json.dumps({"core": core, "cases": results, "command": " ".join(sys.argv),
                                    "cpus": os.cpu_count()}, indent=1) + "\n")
     return 0
 
