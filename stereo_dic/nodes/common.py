@@ -72,6 +72,7 @@ class DicNode(Node):
             f"{self.get_namespace().rstrip('/')}/{self.get_name()}")
         self.worker = Worker(self)
         self._inputs_by_topic: dict[str, Any] = {}
+        self._input_args: dict[str, tuple] = {}  # topic -> what add_input subscribed it with
         self._reported: set[str] = set()
         self._diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, RESULT_QOS)
         self._diag_timer = self.create_timer(1.0, self.guard(self.publish_health, "diagnostics"))
@@ -113,7 +114,20 @@ class DicNode(Node):
         guarded = self.guard(callback, topic)
         if not raw:
             self.inputs.append(Input(self.fq(topic), msg_type, guarded, _latched(profile)))
+        self._input_args[topic] = (msg_type, guarded, profile, adaptive, raw)
         self._subscribe(topic, msg_type, guarded, profile, adaptive, raw)
+
+    def set_subscribed(self, topic: str, subscribed: bool) -> bool:
+        """Live: make or destroy the subscription of input ``topic`` (an input needed only at
+        times, so that its messages do not travel when they are not needed); offline the bus
+        keeps delivering and the callback decides. True when something changed."""
+        if self.bus is not None or (topic in self._inputs_by_topic) == subscribed:
+            return False
+        if subscribed:
+            self._subscribe(topic, *self._input_args[topic])
+        else:
+            self.destroy_subscription(self._inputs_by_topic.pop(topic))
+        return True
 
     def _subscribe(self, topic, msg_type, callback, profile, adaptive, raw=False) -> None:
         events = None

@@ -84,13 +84,18 @@ class OverlayPublisher:
     def field(self) -> str:
         return self.node.params["overlay.field"]
 
+    def wanted(self) -> bool:
+        """Whether overlays are drawn at all: a rate, and live someone who looks."""
+        if float(self.node.params["overlay.rate_hz"]) <= 0:
+            return False
+        return self.node.bus is not None or \
+            self.node.outputs[self.topic].get_subscription_count() > 0
+
     def due(self, stamp) -> bool:
         """Whether an overlay of the frame ``stamp`` should be drawn now (takes the slot)."""
         from stereo_dic.report.overlay import RateLimiter
         rate = float(self.node.params["overlay.rate_hz"])
-        if rate <= 0:
-            return False
-        if self.node.bus is None and self.node.outputs[self.topic].get_subscription_count() == 0:
+        if not self.wanted():
             return False  # live and nobody looks: no cost at all
         if self._limiter.max_hz != rate:
             self._limiter = RateLimiter(rate)

@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from geometry_msgs.msg import TransformStamped
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header, String
 from std_srvs.srv import Trigger
 
@@ -53,7 +53,7 @@ from stereo_dic.core.stereo.camera import (
 )
 from stereo_dic.core.stereo.triangulation import OUTPUT_FRAMES, RECONSTRUCTIONS, StereoReconstructor
 from stereo_dic.errors import InputError
-from stereo_dic.nodes import clouds, diagnostics, overlays, resume
+from stereo_dic.nodes import clouds, diagnostics, overlays, resume, wire
 from stereo_dic.nodes.common import (
     CAMERA_INFO_QOS,
     IMAGE_QOS,
@@ -84,7 +84,7 @@ from stereo_dic.ros.sync import AUTO_SLOP, STALE_TIMEOUT_S, SYNC_SLOP_TEXT, Stal
 from stereo_dic.ros.transform import transform_stamped
 
 MAX_PENDING_STAMPS = 30  # incomplete tile sets kept per camera before the oldest is dropped
-KEPT_IMAGES = 8  # newest images per camera kept for image statistics and overlays
+KEPT_IMAGES = 8  # newest images per camera kept for the reference pair and overlays
 TICK_S = 0.1
 THROUGHPUT_WINDOW_S = 10.0  # how often a graph that cannot keep up says so
 TRIANGULATE = "triangulating a pair"  # the worker job of each pair
@@ -184,9 +184,10 @@ def parameter_specs() -> list[ParamSpec]:
                   "taking a new one (refused if it belongs to other settings)", read_only=True),
         ParamSpec("max_reprojection_px", 2.0, "pairs whose rays miss by more than this (px) "
                   "are invalid", 0.0, 1e3),
-        ParamSpec("image_statistics_every", 5, "compute image sharpness and brightness (for "
-                  "the defocus and lighting warnings) every n-th pair, reusing them in "
-                  "between (about 20 ms per 1 Mpx pair); 0 = never", 0, 10000),
+        ParamSpec("image_statistics_every", 5, "image sharpness and brightness (for the "
+                  "defocus and lighting warnings) of every n-th pair, measured by the "
+                  "trackers on the images they tracked (asked for with the track request, "
+                  "about 10 ms per 1 Mpx image) and reused in between; 0 = never", 0, 10000),
         *_pace_specs(),
         *_health_specs(),
         *_matching_specs(),
@@ -263,7 +264,6 @@ class Session:
     monitor: object  # stereo_dic.core.stereo.rig_health.RigHealthMonitor
     right_px: np.ndarray | None = None
     image_stats: dict = field(default_factory=dict)
-    pairs_since_stats: int = 0
     monitor_started: bool = False
     applied_motion: object = None  # the monitor's CameraMotion last corrected for
     recalibrated: str = ""  # "<camera> <angle> deg" once the extrinsics were corrected
@@ -280,18 +280,19 @@ class PairInput:
     header: Header
     left: CameraGrid
     right: CameraGrid
-    left_image: Image | None
-    right_image: Image | None
+    left_image: Image | None  # for the overlay only (None: not subscribed)
+    stats: dict  # side -> the trackers' ImageStats that came with (or before) this pair
     first_seen: float
 
 
 class _TileMerger:
     """Collects the tiles of one camera per stamp; yields the merged grid when complete."""
 
-    def __init__(self, tile_count: int) -> None:
+    def __init__(self, tile_count: int, merge=None) -> None:
         self.tile_count = tile_count
         self.pending: dict[int, dict[int, tuple[dict, tuple[int, int]]]] = {}
         self.dropped = 0
+        self.merge = merge or _merge  # of the tiles, in point-id order
 
     def add(self, stamp_ns: int, arrays: dict, grid: tuple[int, int]) -> CameraGrid | None:
         tiles = self.pending.setdefault(stamp_ns, {})
@@ -302,7 +303,7 @@ class _TileMerger:
                 self.dropped += 1
             return None
         del self.pending[stamp_ns]
-        return _merge(list(tiles.values()))
+        return self.merge([tiles[first] for first in sorted(tiles)])
 
     def clear(self) -> None:
         self.pending.clear()
@@ -345,8 +346,12 @@ class StereoNode(DicNode):
         self.warm_up(_matching_settings(self.params), given_points=True)
         from stereo_dic.core.stereo.triangulation import warm_up as warm_up_triangulation
         warm_up_triangulation()
-        # executor thread
+        # executor thread; the images by the camera's own stamp, subscribed only while needed
         self.images: dict[str, OrderedDict[int, Image]] = {s: OrderedDict() for s in SIDES}
+        self._image_stats = {side: _TileMerger(tile_count, _merge_stats) for side in SIDES}
+        self._stats: dict[str, dict[int, object]] = {s: {} for s in SIDES}  # stream stamp ->
+        self._stats_plan = _StatsPlan()
+        self._unresolved: dict[str, list[CompressedImage]] = {s: [] for s in SIDES}
         self.reference: Reference | None = None
         self.phase = "choose"  # choose -> grid -> matching -> tracking
         self.schedule = self._new_schedule()
@@ -385,8 +390,12 @@ class StereoNode(DicNode):
             self.add_input(topics.camera_info(side), CameraInfo,
                            lambda m, s=side: self.on_camera_info(s, m), CAMERA_INFO_QOS,
                            adaptive=True)
-            self.add_input(topics.track(side), PointCloud2,
-                           lambda m, s=side: self.on_track(s, m), RESULT_QOS)
+            self.add_input(topics.image_header(side), Image,
+                           lambda m, s=side: self.on_image_header(s, m), RESULT_QOS)
+            self.add_input(topics.track_packed(side), CompressedImage,
+                           lambda m, s=side: self.on_track_packed(s, m), RESULT_QOS)
+            self.add_input(topics.image_stats(side), CompressedImage,
+                           lambda m, s=side: self.on_image_stats(s, m), RESULT_QOS)
             self.add_output(topics.reference_image(side), Image, LATCHED_QOS)
             self.add_output(topics.track_request(side), Header, RESULT_QOS)
         self.add_output(topics.REL_SEEDS, PointCloud2, LATCHED_QOS)
@@ -462,8 +471,39 @@ class StereoNode(DicNode):
 
     # ------------------------------------------------------------------ inputs
     def on_image(self, side: str, msg: Image) -> None:
+        """An image, subscribed only while the reference pair is chosen or an overlay is
+        drawn: kept by its own stamp (the trackers' announcements pair and pace)."""
+        if not self._images_wanted():
+            return
         check_image(msg)  # refuse a bad image now, not when it is needed
-        if self.rig is not None:  # nor one that does not fit the calibration: it never pairs
+        kept = self.images[side]
+        kept[stamp_to_ns(msg.header.stamp)] = msg
+        while len(kept) > KEPT_IMAGES:
+            kept.popitem(last=False)
+        if self.phase == "choose":
+            self._advance()
+
+    def _images_wanted(self) -> bool:
+        return self.phase == "choose" or self.overlay.wanted()
+
+    def _subscribe_images(self) -> None:
+        """Live: the image topics are subscribed only while they are needed, so the images
+        stay on the camera host the rest of the time (docs/multihost.md)."""
+        wanted = self._images_wanted()
+        changed = False
+        for side in SIDES:
+            for suffix, _ in IMAGE_TRANSPORTS:
+                changed |= self.set_subscribed(topics.image(side) + suffix, wanted)
+        if changed:
+            self.get_logger().info(("subscribed to" if wanted else "unsubscribed from") +
+                                   " the camera images")
+            if not wanted:
+                for kept in self.images.values():
+                    kept.clear()
+
+    def on_image_header(self, side: str, msg: Image) -> None:
+        """A tracker received an image (its header and size, without the pixels)."""
+        if self.rig is not None:  # an image that does not fit the calibration never pairs
             check_image_size(side, msg.width, msg.height, getattr(self.rig, side))
         stamp = self._stream_stamp(side, stamp_to_ns(msg.header.stamp))
         if stamp is None:
@@ -474,10 +514,6 @@ class StereoNode(DicNode):
         if stale:
             self.health.warnings = stale
             self.get_logger().warning(stale[0], throttle_duration_sec=5.0)
-        kept = self.images[side]
-        kept[stamp] = msg
-        while len(kept) > KEPT_IMAGES:
-            kept.popitem(last=False)
         self._first_seen.setdefault(stamp, now_s())
         self.schedule.image(side, stamp)
         self._warn_if_unpaired()
@@ -512,7 +548,10 @@ class StereoNode(DicNode):
     def _request(self, side: str, pair: Pair) -> None:
         """Ask ``side``'s trackers for their image of ``pair`` (by the camera's own stamp)."""
         raw = self._maps[side].raw(pair.stamp(side))
-        self.emit(topics.track_request(side), Header(stamp=ns_to_stamp(raw)))
+        stats = self._stats_plan.wanted(pair, self.params["image_statistics_every"],
+                                        self.schedule.sync.timing_warning)
+        self.emit(topics.track_request(side), Header(
+            stamp=ns_to_stamp(raw), frame_id=topics.STATS_REQUEST if stats else ""))
 
     def on_camera_info(self, side: str, msg: CameraInfo) -> None:
         if self.params["calibration_dir"]:
@@ -556,9 +595,53 @@ class StereoNode(DicNode):
             return  # the grid in use, announced again (a left tracker restarted)
         self._start_matching(ref, merged)
 
-    def on_track(self, side: str, msg: PointCloud2) -> None:
-        raw = stamp_to_ns(msg.header.stamp)  # the camera's own stamp
-        arrays, grid = clouds.read(msg, clouds.TRACK_FIELDS)
+    def on_track_packed(self, side: str, msg: CompressedImage) -> None:
+        """A tracker's track without its reference positions (nodes/wire.py): they are the
+        reference's; kept until the reference's grid or seeds are known."""
+        ref = self.reference
+        known = None if ref is None or ref.grid is None else (
+            ref.left_px if side == "left" else ref.right_px)
+        if known is None:
+            pending = self._unresolved[side]
+            pending[:] = [*pending[-MAX_PENDING_STAMPS:], msg]
+            return
+        unpacked = wire.unpack_track(msg, known)
+        if unpacked is not None:  # else: tracked from another reference (an older one)
+            self.on_track(side, *unpacked)
+
+    def _resolve_tracks(self) -> None:
+        """The tracks that came before the reference's grid or seeds were known."""
+        for side in SIDES:
+            pending, self._unresolved[side] = self._unresolved[side], []
+            for msg in pending:
+                self.on_track_packed(side, msg)
+
+    def on_image_stats(self, side: str, msg: CompressedImage) -> None:
+        """A tracker's image statistics of a frame it tracked (one message per tile)."""
+        header, ids, samples = wire.unpack_stats(msg)
+        stamp = self._maps[side].stream(stamp_to_ns(header.stamp))
+        merged = self._image_stats[side].add(stamp, {"id": ids, "samples": samples}, (0, 0))
+        if merged is not None:
+            kept = self._stats[side]
+            kept[stamp] = merged
+            while len(kept) > MAX_PENDING_STAMPS:
+                del kept[min(kept)]
+
+    def _take_stats(self, pair: Pair) -> dict:
+        """The newest statistics of each camera up to ``pair`` (a late one counts for the
+        next pair); older ones are forgotten."""
+        out = {}
+        for side in SIDES:
+            kept, stamp = self._stats[side], pair.stamp(side)
+            upto = [s for s in kept if s <= stamp]
+            if upto:
+                out[side] = kept[max(upto)]
+            for s in upto:
+                del kept[s]
+        return out
+
+    def on_track(self, side: str, header: Header, arrays: dict, grid: tuple[int, int]) -> None:
+        raw = stamp_to_ns(header.stamp)  # the camera's own stamp
         self._check_rejoined(side, raw)
         stamp = self._maps[side].stream(raw)
         merged = self._tracks[side].add(stamp, arrays, grid)
@@ -571,7 +654,7 @@ class StereoNode(DicNode):
             return
         if not self._belongs_to_reference(side, merged):
             return  # a tracker on an older reference
-        self._received[(side, stamp)] = (msg.header, merged)
+        self._received[(side, stamp)] = (header, merged)
         self._pair_done(self.schedule.track(side, stamp, now))
         self._advance()
 
@@ -644,10 +727,10 @@ class StereoNode(DicNode):
         pair = self.schedule.latest
         if pair is None or self._trackers_missing():
             return
-        left, right = self.images["left"].get(pair.left_ns), self.images["right"].get(
-            pair.right_ns)
+        left, right = (self.images[side].get(self._maps[side].raw(pair.stamp(side)))
+                       for side in SIDES)
         if left is None or right is None:
-            return
+            return  # the images of the newest pair are still on their way
         self.schedule.latest = None
         # a pair that does not fit the calibration is refused (counted); the next one is tried
         check_stereo_images(image_to_gray(left), image_to_gray(right), self.rig)
@@ -658,6 +741,9 @@ class StereoNode(DicNode):
         for merger in self._tracks.values():
             merger.clear()
         self._received.clear()
+        # the trackers measure their reference frame: the first checked pair, unless flagged
+        self._stats_plan = _StatsPlan(reference_tracked=not self.schedule.sync.timing_warning(
+            pair.left_ns, pair.right_ns))
         self._first_seen = {s: t for s, t in self._first_seen.items() if s >= pair.left_ns}
         for side, msg in (("left", left), ("right", right)):
             self.emit(topics.reference_image(side), msg)
@@ -673,6 +759,7 @@ class StereoNode(DicNode):
         ref.grid, ref.right_px, ref.valid = grid, None, None
         self.phase = "matching"
         self.schedule.set_ready("left", time.monotonic())
+        self._resolve_tracks()
         rig, params = self.rig, dict(self.params)
         self.worker.submit("matching the reference pair",
                            lambda: self._work_match(ref, grid, rig, params),
@@ -697,6 +784,7 @@ class StereoNode(DicNode):
             {"x": ref.right_px[:, 0], "y": ref.right_px[:, 1]}, ref.valid, ref.grid["id"]))
         self._announce_reference(ref.left_msg.header.stamp)
         self.schedule.set_ready("right", time.monotonic())
+        self._resolve_tracks()
         self._advance()
 
     def _adopt_reference(self, new_id: str, stamp) -> None:
@@ -793,9 +881,8 @@ class StereoNode(DicNode):
         # carry its own stamps)
         header = Header(stamp=ns_to_stamp(pair.left_ns), frame_id=lh.frame_id)
         job = PairInput(self.reference.pair, pair, header, lt, rt,
-                        self.images["left"].get(pair.left_ns),
-                        self.images["right"].get(pair.right_ns),
-                        self._first_seen.pop(pair.left_ns, now_s()))
+                        self.images["left"].get(self._maps["left"].raw(pair.left_ns)),
+                        self._take_stats(pair), self._first_seen.pop(pair.left_ns, now_s()))
         for s in [s for s in self._first_seen if s < pair.left_ns]:
             del self._first_seen[s]
         self.worker.submit(TRIANGULATE, lambda: self._work_pair(job), self._triangulated)
@@ -884,6 +971,7 @@ class StereoNode(DicNode):
             state = "tracking"
         self.health.state = state
         self._count_drops()
+        self._subscribe_images()
 
     def _count_drops(self) -> None:
         """The scheduler's counts by cause are the node's dropped pairs."""
@@ -1053,16 +1141,39 @@ def _recalibrate(session: Session, mode: str):
 
 # ---------------------------------------------------------------------- rig health
 
+class _StatsPlan:
+    """Which pairs' image statistics the trackers measure: the first pair of a reference
+    that goes through the rig-health checks, then every ``image_statistics_every``-th (pairs
+    flagged for their timing do not count), decided when a pair is asked for. The trackers
+    measure their reference frame by themselves (``reference_tracked``)."""
+
+    def __init__(self, *, reference_tracked: bool = False) -> None:
+        self.started, self.since = reference_tracked, int(reference_tracked)
+        self.decided: OrderedDict[int, bool] = OrderedDict()
+
+    def wanted(self, pair: Pair, every: int, timing_warning) -> bool:
+        if pair.left_ns not in self.decided:  # asked again (a tracker restarted): the same
+            checked = not timing_warning(pair.left_ns, pair.right_ns)
+            want = bool(checked and every and (not self.started or self.since >= every))
+            if want:
+                self.started, self.since = True, 0
+            self.since += int(checked)
+            self.decided[pair.left_ns] = want
+            while len(self.decided) > MAX_PENDING_STAMPS:
+                self.decided.popitem(last=False)
+        return self.decided[pair.left_ns]
+
+
+def _merge_stats(tiles: list[tuple[dict, tuple[int, int]]]):
+    from stereo_dic.core.stereo.rig_health import combine_point_samples
+    return combine_point_samples([t["samples"] for t, _ in tiles])
+
+
 def _health_warnings(session: Session, job: PairInput, left_px, right_px, result,
                      every: int) -> list[str]:
-    from stereo_dic.core.stereo.rig_health import frame_stats, image_statistics
-    if every and (not session.monitor_started or session.pairs_since_stats >= every):
-        for side, msg, px in (("left", job.left_image, left_px),
-                              ("right", job.right_image, right_px)):
-            if msg is not None:
-                session.image_stats[side] = image_statistics(image_to_gray(msg), points=px)
-        session.pairs_since_stats = 0
-    session.pairs_since_stats += 1
+    from stereo_dic.core.stereo.rig_health import frame_stats
+    if every:  # the trackers measured them on the pairs _StatsPlan asked for
+        session.image_stats.update(job.stats)
     rig = session.reconstructor.rig
     stats = frame_stats(rig, left_px, right_px, result.valid, zncc_left=job.left["zncc"],
                         zncc_right=job.right["zncc"], left_image=session.image_stats.get("left"),

@@ -34,13 +34,13 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
-from sensor_msgs.msg import Image, PointCloud2
+from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
 from stereo_dic.core.tracking.guards import guarded_track
 from stereo_dic.errors import InputError
-from stereo_dic.nodes import clouds, diagnostics, overlays, resume
+from stereo_dic.nodes import clouds, diagnostics, overlays, resume, wire
 from stereo_dic.nodes.common import (
     IMAGE_QOS,
     LATCHED_QOS,
@@ -208,6 +208,7 @@ class TrackerNode(DicNode):
         self._seeds: Seeds | None = None  # the stereo node's latest (right camera)
         self._seeds_in_use: Seeds | None = None
         self._want_reset = False
+        self._stats_wanted: set[int] = set()  # requested stamps to measure image statistics of
         self._stamps = StampGuard(self.camera)  # strays refused, a restarted clock followed
         self._state_error = ""  # the saved state could not be used (resume)
         self._wait = _Waiting("the reference pair from the stereo node" if self.mode == "stereo"
@@ -225,6 +226,7 @@ class TrackerNode(DicNode):
             self.add_input(topics.reference_image(cam), Image, self.on_reference_image,
                            LATCHED_QOS)
             self.add_input(topics.track_request(cam), Header, self.on_request, RESULT_QOS)
+            self._add_wire_outputs(cam)
             if cam == "left":
                 self.add_output(topics.REL_LEFT_REFERENCE, PointCloud2, LATCHED_QOS)
             else:
@@ -271,6 +273,7 @@ class TrackerNode(DicNode):
             raise InputError(f"image shape {msg.width}x{msg.height} differs from the reference "
                              f"image's {self._shape[1]}x{self._shape[0]}")
         stamp = stamp_to_ns(msg.header.stamp)
+        self._announce_image(msg)
         if not self._stamp_accepted(stamp):
             return
         if self.mode == "2d":
@@ -312,6 +315,7 @@ class TrackerNode(DicNode):
         stamp = stamp_to_ns(msg.stamp)
         if self.last_ns is not None and stamp <= self.last_ns:
             return  # asked again for a frame already tracked
+        self._note_stats_request(msg)
         self.requests = [stamp]
         self._serve()
 
@@ -507,10 +511,11 @@ class TrackerNode(DicNode):
         session.frames += 1
         valid = np.asarray(result.valid, dtype=bool).ravel()
         points = np.asarray(result.points, dtype=np.float64).reshape(-1, 2)
-        self.emit(f"{self.camera}/dic/track", clouds.make(
-            msg.header.stamp, self._frame_id(msg), session.tile_shape, {
-                "x": points[:, 0], "y": points[:, 1], "u": result.u, "v": result.v,
-                "zncc": result.zncc}, valid, session.ids))
+        cloud = clouds.make(msg.header.stamp, self._frame_id(msg), session.tile_shape, {
+            "x": points[:, 0], "y": points[:, 1], "u": result.u, "v": result.v,
+            "zncc": result.zncc}, valid, session.ids)
+        self.emit(f"{self.camera}/dic/track", cloud)
+        self._send_to_stereo(session, image, cloud)
         processing = now_s() - t0
         resume.save_tracker_progress(self, session)  # state_dir: the warm start
         # after the result went out, so the picture never delays it
@@ -521,6 +526,42 @@ class TrackerNode(DicNode):
                 "valid_fraction": valid_fraction(valid),
                 "mean_zncc": float(zncc.mean()) if zncc.size else float("nan"),
                 "warnings": list(getattr(result, "warnings", ()) or ())}
+
+    # ------------------------------------------------------------------ to the stereo node
+    # (nodes/wire.py, docs/multihost.md: what crosses the network instead of the images)
+    def _add_wire_outputs(self, cam: str) -> None:
+        if self.tile[0] == 0:  # one announcement per image: tile 0's
+            self.add_output(topics.image_header(cam), Image, RESULT_QOS)
+        self.add_output(topics.track_packed(cam), CompressedImage, RESULT_QOS)
+        self.add_output(topics.image_stats(cam), CompressedImage, RESULT_QOS)
+
+    def _announce_image(self, msg: Image) -> None:
+        """Stereo, tile 0: every image received, without its pixels (the stereo node pairs
+        from these), before this tracker's own stamp checks (the stereo node makes them)."""
+        if self.mode == "stereo" and self.tile[0] == 0:
+            self.emit(topics.image_header(self.camera), wire.image_header(msg))
+
+    def _note_stats_request(self, msg: Header) -> None:
+        """The stereo node wants the image statistics of this frame too."""
+        stamp = stamp_to_ns(msg.stamp)
+        self._stats_wanted = {s for s in self._stats_wanted if s > (self.last_ns or 0)}
+        if msg.frame_id == topics.STATS_REQUEST:
+            self._stats_wanted.add(stamp)
+
+    def _send_to_stereo(self, session: Session, image: np.ndarray, cloud: PointCloud2) -> None:
+        """Stereo: the image statistics (reference frame and asked-for frames) at the current
+        points, exactly as the stereo node computed them from the merged track, then the
+        packed track (its statistics are in before it)."""
+        if self.mode != "stereo":
+            return
+        stamp = stamp_to_ns(cloud.header.stamp)
+        if session.frames == 1 or stamp in self._stats_wanted:
+            from stereo_dic.core.stereo.rig_health import point_samples
+            a = clouds.read(cloud, clouds.TRACK_FIELDS)[0]
+            current = np.c_[a["x"] + a["u"], a["y"] + a["v"]]
+            self.emit(topics.image_stats(self.camera), wire.pack_stats(
+                cloud.header, session.tile_shape, session.ids, point_samples(image, current)))
+        self.emit(topics.track_packed(self.camera), wire.pack_track(cloud))
 
     def _announce_grid(self, stamp, frame_id: str, session: Session) -> None:
         tr = session.tracker

@@ -230,8 +230,8 @@ class ResultsRecorder:
         self.last_unreadable = ""
 
     def __call__(self, topic: str, msg: Any) -> None:
-        if topic.endswith(topics.track_request("")):
-            return  # the stereo node's pacing of the trackers: control, not a result
+        if topic.endswith(topics.BETWEEN_NODES):
+            return  # the stereo node's pacing of the trackers and their inputs: not results
         stamp = stamp_to_ns(msg.header.stamp)
         if self.writer is not None:
             self.writer.write(topic, msg, stamp)
@@ -239,7 +239,7 @@ class ResultsRecorder:
 
     def record_raw(self, topic: str, msgtype: str, raw: bytes, stamp_ns: int) -> None:
         """CDR bytes of an output message stamped ``stamp_ns`` (its header's stamp)."""
-        if topic.endswith(topics.track_request("")):
+        if topic.endswith(topics.BETWEEN_NODES):
             return
         if self.writer is not None:
             self.writer.write_raw(topic, msgtype, raw, stamp_ns)

@@ -46,6 +46,30 @@ def track_request(camera: str) -> str:
     return f"{camera}/dic/track_request"
 
 
+def image_header(camera: str) -> str:
+    """sensor_msgs/Image without pixels: the header and size of every image the camera's
+    (first) tracker received, from which the stereo node pairs (docs/multihost.md)."""
+    return f"{camera}/dic/image_header"
+
+
+def track_packed(camera: str) -> str:
+    """The camera's track, losslessly packed for the wire (``ros/packed.py``)."""
+    return f"{camera}/dic/track_packed"
+
+
+def image_stats(camera: str) -> str:
+    """The rig-health image statistics of a tracked image, packed (``ros/packed.py``)."""
+    return f"{camera}/dic/image_stats"
+
+
+#: topics between the graph's nodes that are control or a second form of a result (the
+#: packed track), never results themselves: ``stereo-dic process`` does not record them
+BETWEEN_NODES = ("/dic/track_request", "/dic/image_header", "/dic/track_packed",
+                 "/dic/image_stats")
+
+#: track_request frame_id: measure the image statistics of this frame too
+STATS_REQUEST = "image_statistics"
+
 #: role -> relative name of each result topic that `stereo-dic process` records
 RESULT_TOPICS: dict[str, str] = {
     "points": REL_POINTS, "strain": REL_STRAIN, "strain2d": REL_STRAIN2D,

@@ -93,11 +93,7 @@ def image_statistics(image: np.ndarray, *, points=None, window: int = 21) -> Ima
     with a Gaussian of sigma 3 px: a smooth gain or offset (lighting) scales numerator and
     denominator alike, a blur lowers the fine-scale numerator more.
     """
-    img = np.asarray(image)
-    if img.ndim != 2 or min(img.shape) < 8:
-        raise InputError(f"image_statistics needs a 2D grey image of at least 8 x 8 px, got "
-                         f"shape {img.shape}")
-    f = img.astype(np.float32)
+    f = _float_image(image)
     fine = _gradient_magnitude(f)
     coarse = _coarse_gradient_magnitude(f)
     if points is None:
@@ -107,12 +103,45 @@ def image_statistics(image: np.ndarray, *, points=None, window: int = 21) -> Ima
         tiles = tuple(float(f[r[0]:r[-1] + 1, c[0]:c[-1] + 1].mean()) for r in rows
                       for c in cols)
         return ImageStats(float(f.mean()), g, g / gc if gc > 0 else float("nan"), tiles)
+    return combine_point_samples([_point_samples(f, fine, coarse, points, window)])
+
+
+@dataclass(frozen=True, eq=False)
+class PointSamples:
+    """``image_statistics`` at some points before they are combined: what the tracker of one
+    camera (or one tile of it) measures on the image it tracked, so that the image itself
+    need not travel to the stereo node (docs/multihost.md)."""
+
+    point_means: np.ndarray  # (N,) window mean grey level at each point (NaN: not inside)
+    gradient: float  # mean fine gradient over the points inside (NaN: none)
+    coarse_gradient: float  # mean coarse gradient over the points inside (NaN: none)
+    count: int  # points inside the image
+
+
+def point_samples(image: np.ndarray, points, *, window: int = 21) -> PointSamples:
+    """The samples of ``image_statistics(image, points=points)``; a point set with no point
+    inside the image gives ``count`` 0 (``combine_point_samples`` refuses it)."""
+    f = _float_image(image)
+    return _point_samples(f, _gradient_magnitude(f), _coarse_gradient_magnitude(f), points,
+                          window)
+
+
+def _float_image(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim != 2 or min(img.shape) < 8:
+        raise InputError(f"image_statistics needs a 2D grey image of at least 8 x 8 px, got "
+                         f"shape {img.shape}")
+    return img.astype(np.float32)
+
+
+def _point_samples(f, fine, coarse, points, window: int) -> PointSamples:
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     c = np.rint(np.where(np.isfinite(pts), pts, -1)).astype(np.int64)
     rows, cols = f.shape
     ok = (c[:, 0] >= 0) & (c[:, 1] >= 0) & (c[:, 0] < cols) & (c[:, 1] < rows)
     if not ok.any():
-        raise InputError("image_statistics: no point lies inside the image")
+        nan = np.full(len(pts), np.nan)
+        return PointSamples(nan, float("nan"), float("nan"), 0)
 
     def sampled(a: np.ndarray, at: np.ndarray, side: int) -> np.ndarray:
         box = cv2.boxFilter(a, cv2.CV_32F, (side, side), borderType=cv2.BORDER_REPLICATE)
@@ -123,7 +152,23 @@ def image_statistics(image: np.ndarray, *, points=None, window: int = 21) -> Ima
     half = np.minimum(c // 2, np.array(coarse.shape[::-1]) - 1)  # the coarse map's pixels
     means, g = sampled(f, c, window), sampled(fine, c, window)
     gc = sampled(coarse, half, (window // 2) | 1)
-    g_mean, gc_mean = float(np.nanmean(g)), float(np.nanmean(gc))
+    return PointSamples(means, float(np.nanmean(g)), float(np.nanmean(gc)), int(ok.sum()))
+
+
+def combine_point_samples(parts: list[PointSamples]) -> ImageStats:
+    """One ``ImageStats`` of the samples of several point sets (tiles, in point-id order).
+    One part gives exactly ``image_statistics``' numbers; several weigh the gradients by
+    their point counts (equal to the last bits of the sum)."""
+    inside = [p for p in parts if p.count]
+    if not inside:
+        raise InputError("image_statistics: no point lies inside the image")
+    if len(inside) == 1:
+        g_mean, gc_mean = inside[0].gradient, inside[0].coarse_gradient
+    else:
+        n = sum(p.count for p in inside)
+        g_mean = float(sum(p.gradient * p.count for p in inside) / n)
+        gc_mean = float(sum(p.coarse_gradient * p.count for p in inside) / n)
+    means = np.concatenate([np.asarray(p.point_means, dtype=np.float64) for p in parts])
     return ImageStats(float(np.nanmean(means)), g_mean,
                       g_mean / gc_mean if gc_mean > 0 else float("nan"), (), means)
 
