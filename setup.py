@@ -17,10 +17,10 @@ setup(
         (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
         (f"share/{PACKAGE}/config",
          [*glob("config/*.yaml"), *glob("config/*.rviz"),
-          f"{PACKAGE}/ros/fastdds_large_images.xml"]),
+          f"{PACKAGE}/ros/fastdds_large_images.xml", f"{PACKAGE}/ros/fastdds_multihost.xml"]),
     ],
     # the Fast DDS profile is read from the installed package by path
-    package_data={f"{PACKAGE}.ros": ["fastdds_large_images.xml"]},
+    package_data={f"{PACKAGE}.ros": ["fastdds_large_images.xml", "fastdds_multihost.xml"]},
     install_requires=["setuptools"],
     zip_safe=False,
     maintainer="stereo_dic developers",

@@ -185,7 +185,7 @@
     resume: false
     # pairs whose rays miss by more than this (px) are invalid
     max_reprojection_px: 2.0
-    # compute image sharpness and brightness (for the defocus and lighting warnings) every n-th pair, reusing them in between (about 20 ms per 1 Mpx pair); 0 = never
+    # image sharpness and brightness (for the defocus and lighting warnings) of every n-th pair, measured by the trackers on the images they tracked (asked for with the track request, about 10 ms per 1 Mpx image) and reused in between; 0 = never
     image_statistics_every: 5
     # a requested track not received within this time gives its pair up (the cameras are asked for the next one); 0 = measured: 5 x the slowest of the camera's last 10 request-to-track times, at least 2 s (docs/live.md)
     track_timeout_s: 0.0

@@ -1,12 +1,15 @@
 """Launch the stereo_dic graph on a rig with a full ROS 2 install (launch_ros).
 
     ros2 launch stereo_dic stereo_dic.launch.py [params_file:=...] [namespace:=/stereo]
-        [tiles:=1] [calibration:=true] [out:=TEST_DIR [continue:=true]]
+        [tiles:=1] [calibration:=true] [out:=TEST_DIR [continue:=true]] [only:=trackers]
 
 ``out:=TEST_DIR`` records the test as `stereo-dic run --out TEST_DIR` does (recorder_node,
 docs/record.md) and gives the trackers and the stereo node their state folder in
 ``TEST_DIR/state``; without it they keep it in a temporary folder of this launch. Either way
 a node that dies is respawned and resumes the test's reference.
+
+``only:=`` starts part of the graph on this host, as `stereo-dic run --only` (comma-separated
+node kinds or names, ``trackers`` for every tracker; docs/multihost.md).
 
 Without the launch package, `stereo-dic run [--processes]` starts the same graph.
 """
@@ -35,7 +38,12 @@ def _nodes(context):
                   else tempfile.mkdtemp(prefix="stereo_dic_state_"))
     state = {"state_dir": state_root, "resume": True}  # each node in state_root/<its name>
 
+    only = {"tracker" if w.strip() in ("trackers", "camera") else w.strip()
+            for w in LaunchConfiguration("only").perform(context).split(",") if w.strip()}
+
     def node(executable, name, fixed):
+        if only and executable.removesuffix("_node") not in only and name not in only:
+            return None  # another host's part of the graph
         # respawn: a node that dies takes up the current reference by itself (docs/live.md)
         return Node(package=PACKAGE, executable=executable, name=name, namespace=namespace,
                     parameters=[*params, fixed], output="screen", respawn=True,
@@ -59,7 +67,7 @@ def _nodes(context):
         if params_file:
             recorder["params_file"] = params_file
         actions.append(node("recorder_node", "recorder_node", recorder))
-    return actions
+    return [a for a in actions if a is not None]
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -74,6 +82,9 @@ def generate_launch_description() -> LaunchDescription:
                               description="also start calibration_node"),
         DeclareLaunchArgument("out", default_value="",
                               description="test folder to record the test into (empty: none)"),
+        DeclareLaunchArgument("only", default_value="",
+                              description="comma-separated node kinds or names to start on "
+                              "this host (e.g. trackers, or stereo,strain,gauges); empty: all"),
         DeclareLaunchArgument("continue", default_value="false",
                               description="go on with the test in out:= that holds one already"),
         OpaqueFunction(function=_nodes),

@@ -221,19 +221,30 @@ def _one_image_missed(frames, tracker: str, *, tiles: int = 1):
     return run, node, stereo
 
 
-def test_a_requested_image_that_never_came_is_answered_at_once(frames):
-    """The right tracker misses an image the stereo node has: it answers 'not tracked' as soon
-    as a later image arrives, the pair is dropped, and the next pairs go on."""
+def test_an_image_the_tracker_never_got_leaves_its_pair_unpaired(frames):
+    """The right tracker misses an image: the stereo node learns of images from the trackers
+    (docs/multihost.md), so it never sees that one; the left image stays unpaired, is counted,
+    and the next pairs go on."""
     run, right, stereo = _one_image_missed(frames, "right_tracker")
     assert sorted(run.points) == [f[0] for f in frames if f[0] != frames[3][0]]
+    assert stereo.health.dropped_by_cause == {"unpaired": 1}
+    assert right.health.dropped_by_cause == {}
+
+
+def test_a_requested_image_that_never_came_is_answered_at_once(frames):
+    """A tile misses an image the camera's first tile announced: asked for it, it answers
+    'not tracked' as soon as a later image arrives, the pair is dropped, and the next pairs
+    go on."""
+    run, tile, stereo = _one_image_missed(frames, "right_tracker_1", tiles=2)
+    assert sorted(run.points) == [f[0] for f in frames if f[0] != frames[3][0]]
     assert stereo.health.dropped_by_cause == {"not_tracked": 1}
-    assert right.health.dropped_by_cause == {"not_received": 1}
+    assert tile.health.dropped_by_cause == {"not_received": 1}
 
 
 def test_a_tile_that_missed_its_image_drops_the_pair_whole(frames):
     """Two tiles per camera, one of them misses an image: the pair is dropped and counted, not
     published with that tile's half of the grid invalid."""
-    run, tile, stereo = _one_image_missed(frames, "right_tracker_0", tiles=2)
+    run, tile, stereo = _one_image_missed(frames, "right_tracker_1", tiles=2)
     assert sorted(run.points) == [f[0] for f in frames if f[0] != frames[3][0]]
     assert stereo.health.dropped_by_cause == {"not_tracked": 1}
     valid = [clouds.read(m, ("z",))[0]["valid"].mean() for m in run.points.values()]

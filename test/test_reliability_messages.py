@@ -174,13 +174,16 @@ def test_a_camera_info_of_another_image_size_is_refused(run, frames):
 
 
 @pytest.mark.parametrize("missing", ["u", "zncc", "valid"])
-def test_a_track_cloud_without_its_fields_is_rejected(run, frames, missing):
+def test_a_track_without_its_fields_is_rejected(run, frames, missing):
+    """The stereo node's track input is the packed track (nodes/wire.py)."""
+    from stereo_dic.ros import packed
     run.pair(frames[0][1])
-    track = next(m for t, m in run.out if t == f"{NS}/left/dic/track")
-    bad = copy.deepcopy(track)
-    bad.fields = [f for f in bad.fields if f.name != missing]
+    track = next(m for t, m in run.out if t == f"{NS}/left/dic/track_packed")
+    p = packed.unpack(track, "track")
+    bad = packed.pack(p.header, "track", p.grid_shape,
+                      {k: v for k, v in p.arrays.items() if k != missing}, p.meta)
     stereo = run.node("stereo_node")
-    run.deliver("left/dic/track", bad)
+    run.deliver("left/dic/track_packed", bad)
     assert stereo.health.rejected_messages == 1 and missing in stereo.health.last_error
     run.pair(frames[1][1], infos=False)
     assert len(run.points()) == 2

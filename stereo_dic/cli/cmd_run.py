@@ -1,7 +1,9 @@
 """`stereo-dic run`: the whole node graph for live cameras, without the launch package.
 
 Composed (default): every node in this process on one executor. ``--processes``: one process
-per node (``python -m stereo_dic.nodes.<node>``), as the launch file does.
+per node (``python -m stereo_dic.nodes.<node>``), as the launch file does. ``--only``: the part
+of the graph that runs on this host (``--only trackers`` beside the cameras, ``--only
+stereo,strain,gauges`` elsewhere: docs/multihost.md).
 
 ``--out TEST_DIR`` records the test (``nodes/recorder_node.py``, docs/record.md): the input
 bag, the results, summary.json, job.json and the calibration copy, and the nodes keep their
@@ -32,6 +34,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fast-gauges", action="store_true",
                         help="also the extensometers and probes at every camera frame "
                              "(dic/gauges/fast, docs/gauges.md)")
+    parser.add_argument("--only", default=None, metavar="NODES",
+                        help="start only these nodes on this host, comma-separated kinds, "
+                        "groups or names: trackers (the camera host), stereo,strain,gauges, "
+                        "recorder, ... (the graph over several hosts: docs/multihost.md)")
     parser.add_argument("--namespace", default="/stereo")
     for side in ("left", "right"):
         parser.add_argument(f"--{side}-topic", default=None,
@@ -110,6 +116,7 @@ def _run(args: argparse.Namespace, doc: dict, state_root: Path | None) -> int:
             calibration_dir=args.calibration, params_file=args.params, tiles=args.tiles,
             continue_test=args.continue_test, extra_topics=args.record_topics)
         specs.append(recorder)
+    specs = graph.only(specs, args.only)
     from dataclasses import replace
 
     from stereo_dic.nodes.inputs import camera_remaps

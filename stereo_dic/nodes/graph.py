@@ -113,6 +113,28 @@ def with_state(specs: Sequence[NodeSpec], state_root: str | Path | None) -> list
             if s.kind in STATEFUL_KINDS else s for s in specs]
 
 
+#: ``--only`` groups besides the node kinds: ``trackers`` = every tracker (docs/multihost.md)
+GROUPS = {"trackers": ("tracker",), "camera": ("tracker",),
+          "processing": ("stereo", "strain", "gauges", "gauges_fast", "calibration")}
+
+
+def only(specs: Sequence[NodeSpec], selection: str | None) -> list[NodeSpec]:
+    """The part of the graph to start on this host: ``selection`` names node kinds
+    (``stereo``, ``strain``, ...), groups (``trackers``) or node names, comma-separated;
+    None or empty: all of it."""
+    if not selection:
+        return list(specs)
+    wanted = [w.strip() for w in selection.split(",") if w.strip()]
+    known = {*GROUPS, *(s.kind for s in specs), *(s.name for s in specs)}
+    unknown = [w for w in wanted if w not in known]
+    if unknown or not wanted:
+        from stereo_dic.errors import InputError
+        raise InputError(f"--only {selection}: unknown {', '.join(unknown) or 'selection'}; "
+                         f"choose from {', '.join(sorted(known))}")
+    kinds = {k for w in wanted for k in GROUPS.get(w, (w,))}
+    return [s for s in specs if s.kind in kinds or s.name in wanted]
+
+
 def recorder_spec(out_dir: str | Path, *, run_id: str, mode: str = "stereo",
                   calibration_dir: str | None = None, params_file: str | None = None,
                   tiles: int = 1, continue_test: bool = False,

@@ -499,10 +499,12 @@ class TrackerNode(DicNode):
             return
         n = len(session.ids)
         nan = np.full(n, np.nan)
-        self.emit(f"{self.camera}/dic/track", clouds.make(
+        cloud = clouds.make(
             ns_to_stamp(stamp_ns), frame_id or topics.frame(self.camera), session.tile_shape,
             {"x": nan, "y": nan, "u": nan, "v": nan, "zncc": nan}, np.zeros(n, bool),
-            session.ids))
+            session.ids)
+        self.emit(f"{self.camera}/dic/track", cloud)
+        self.emit(topics.track_packed(self.camera), wire.pack_track(cloud))
 
     def _track_and_publish(self, session: Session, msg: Image, image: np.ndarray,
                            t0: float) -> dict:

@@ -21,6 +21,7 @@ from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 from std_msgs.msg import Header
 
 from stereo_dic.core.stereo.rig_health import PointSamples
+from stereo_dic.errors import MessageConversionError
 from stereo_dic.ros import packed, pointcloud
 
 TRACK_KIND = "track"
@@ -57,6 +58,10 @@ def unpack_track(msg: CompressedImage, reference_px: np.ndarray | None
     the float32 ``reference_px`` (N, 2) of its point ids; None when those are not the
     positions it was tracked from (a tracker on another reference, or none known yet)."""
     p = packed.unpack(msg, TRACK_KIND)
+    missing = [n for n in (*_TRACK_FLOATS, "valid", "id") if n not in p.arrays]
+    if missing:
+        raise MessageConversionError(f"packed track lacks field(s) {', '.join(missing)}; has "
+                                     f"{', '.join(p.arrays)}")
     ids = p.arrays["id"].astype(np.int64)
     valid = p.arrays["valid"] != 0
     if reference_px is None or (ids.size and ids.max() >= len(reference_px)):
@@ -92,5 +97,5 @@ def unpack_stats(msg: CompressedImage) -> tuple[Header, np.ndarray, PointSamples
                                float(p.meta["gradient"]), float(p.meta["coarse_gradient"]),
                                int(p.meta["count"]))
     except (KeyError, ValueError) as exc:
-        raise packed.MessageConversionError(f"packed image_stats: missing {exc}") from None
+        raise MessageConversionError(f"packed image_stats: missing {exc}") from None
     return p.header, p.arrays["id"].astype(np.int64), samples

@@ -14,6 +14,8 @@ from collections.abc import Mapping, MutableMapping
 from pathlib import Path
 
 PROFILE = Path(__file__).with_name("fastdds_large_images.xml")
+#: UDPv4 only, large socket buffers: every process of a graph over several hosts (docs/multihost.md)
+MULTIHOST_PROFILE = Path(__file__).with_name("fastdds_multihost.xml")
 PROFILE_VARIABLES = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
 FAST_DDS = "rmw_fastrtps_cpp"
 

@@ -81,7 +81,7 @@ def unpack(msg: CompressedImage, kind: str) -> Packed:
         raw = inflater.decompress(bytes(msg.data), size)
     except zlib.error as exc:
         raise MessageConversionError(f"packed {kind}: corrupt data ({exc})") from exc
-    if len(raw) != size or inflater.unconsumed_tail:
+    if len(raw) != size or inflater.unconsumed_tail or not inflater.eof:
         raise MessageConversionError(f"packed {kind}: {len(raw)} bytes of data, its format "
                                      f"says {size}")
     arrays, at = {}, 0
