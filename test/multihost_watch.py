@@ -7,6 +7,8 @@
 ``--count``: raw subscriptions that count each topic's messages and serialized bytes (what a
 process of this side receives of them), printed as one ``counts <json>`` line at the end, and
 ``image <stamp> <monotonic s>`` for every left image (the start of the latency).
+``--stereo``: the stereo node's last status on /diagnostics (its pairs dropped by cause), as
+one ``stereo <json>`` line at the end.
 Runs until SIGINT or SIGTERM.
 """
 from __future__ import annotations
@@ -41,6 +43,7 @@ def main() -> int:
     parser.add_argument("--namespace", required=True)
     parser.add_argument("--points", default=None)
     parser.add_argument("--count", nargs="*", default=[])
+    parser.add_argument("--stereo", action="store_true")
     args = parser.parse_args()
 
     import rclpy
@@ -54,7 +57,8 @@ def main() -> int:
     stop = []
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-    rclpy.init(args=[])
+    from rclpy.signals import SignalHandlerOptions
+    rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("multihost_watch")
     ns = args.namespace.rstrip("/")
     writer = None
@@ -80,6 +84,18 @@ def main() -> int:
                                  raw=True)
         node.create_subscription(PointCloud2, f"{ns}/right/dic/seeds", on_seeds,
                                  qos.latched_qos())
+    stereo: dict[str, str] = {}
+    if args.stereo:
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        def on_diagnostics(msg) -> None:
+            for status in msg.status:
+                if status.name == f"{ns}/stereo_node":
+                    stereo.clear()
+                    stereo.update({kv.key: kv.value for kv in status.values})
+
+        node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics,
+                                 qos.results_qos())
     for rel in args.count:
         topic = rel if rel.startswith("/") else f"{ns}/{rel}"
         kind = _type(topic)
@@ -107,6 +123,7 @@ def main() -> int:
         if writer is not None:
             writer.__exit__(None, None, None)
         say("counts " + json.dumps(counts))
+        say("stereo " + json.dumps(stereo))
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

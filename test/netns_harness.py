@@ -14,8 +14,12 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
-from collections.abc import Mapping, Sequence
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 SIDES = ("camera", "processing")
@@ -100,3 +104,81 @@ class TwoHosts:
 
 def _ip(*args: str) -> None:
     subprocess.run(["ip", *args], check=True, capture_output=True, text=True)
+
+
+class Watch:
+    """A ``multihost_watch.py`` process inside a namespace, its stdout read on a thread: the
+    reference, when each cloud (or left image) came, the counts at its end; ``link`` (if
+    given) is read as each cloud after the reference comes (clouds after it -> bytes)."""
+
+    def __init__(self, hosts: TwoHosts, side: str, namespace: str, env, *, points: Path | None
+                 = None, count: Sequence[str] = (), link: Callable[[], int] | None = None,
+                 stereo: bool = False, stderr=None) -> None:
+        cmd = [sys.executable, str(WATCH), "--namespace", namespace]
+        cmd += ["--stereo"] if stereo else []
+        cmd += ["--points", str(points)] if points else []
+        cmd += ["--count", *count] if count else []
+        self.proc = subprocess.Popen(hosts.command(side, cmd), env=env, stdout=subprocess.PIPE,
+                                     stderr=stderr, text=True, start_new_session=True)
+        self.reference: int | None = None
+        self.points: dict[int, float] = {}  # stamp -> monotonic arrival
+        self.images: dict[int, float] = {}
+        self.counts: dict[str, list[int]] = {}
+        self.stereo: dict[str, str] = {}  # the stereo node's last status values
+        self.link: dict[int, int] = {}
+        self._link = link
+        self.ready, self.done = threading.Event(), threading.Event()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            word, _, rest = line.strip().partition(" ")
+            if word == "ready":
+                self.ready.set()
+            elif word == "reference":
+                self.reference = int(rest)
+            elif word in ("points", "image"):
+                stamp, at = rest.split()
+                (self.points if word == "points" else self.images)[int(stamp)] = float(at)
+                if word == "points" and self.reference is not None and self._link:
+                    self.link[sum(s >= self.reference for s in self.points)] = self._link()
+            elif word == "counts":
+                self.counts = json.loads(rest)
+            elif word == "stereo":
+                self.stereo = json.loads(rest)
+        self.done.set()
+
+    def wait_reference(self, timeout: float) -> int | None:
+        deadline = time.monotonic() + timeout
+        while self.reference is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        return self.reference
+
+
+def start(hosts: TwoHosts, side: str, cmd: Sequence[str], env, log) -> subprocess.Popen:
+    """``cmd`` in namespace ``side``, in a process group of its own (a SIGINT stops it all)."""
+    return subprocess.Popen(hosts.command(side, cmd), env=env, stdout=log,
+                            stderr=subprocess.STDOUT, start_new_session=True, text=True)
+
+
+def stop(procs: Sequence[subprocess.Popen]) -> None:
+    """SIGINT each process group, SIGKILL what is left after 30 s."""
+    for p in procs:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGINT)
+    for p in procs:
+        try:
+            p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def split_bag(bag: Path, folder: Path, first_ns: int) -> tuple[Path, Path]:
+    """The reference pair (everything stamped before ``first_ns``) and the rest, as bags."""
+    from stereo_dic.ros.bag import BagWriter, read_raw
+    parts = (folder / "reference_pair", folder / "stream")
+    with BagWriter(parts[0], storage="mcap") as head, BagWriter(parts[1], storage="mcap") as tail:
+        for topic, msgtype, stamp, raw in read_raw(bag):
+            (head if stamp < first_ns else tail).write_raw(topic, msgtype, raw, stamp)
+    return parts

@@ -4,24 +4,29 @@ joined by a veth pair limited to 1 Gbit/s: the camera host plays a 1224x1024 ste
 strain and gauges nodes (`--only stereo,strain,gauges`) and a subscriber recording
 dic/points. DDS goes over UDP between them; every parameter is the default.
 
+The camera host plays the reference pair first and the rest of the stream once the reference
+is set up (the stereo match takes seconds, and on a loaded machine longer than the graph's
+catch-up window `max_lag_s`), so that every pair after it is tracked in order, as offline.
 After the reference pair the images stay on the camera host: what crosses the link per pair
 (both directions, every byte of the veth's counters: tracks, statistics, headers, requests,
 DDS' own traffic) is below 10 % of one image pair, every pair arrives, and the values are
 those of `stereo-dic process` (the same graph on one host) within 1e-5.
+
+"Every pair arrives" is about the network: 12,221 points per camera at 5 Hz is about what
+this 2-core machine tracks when it is quiet, and on a loaded one the graph drops whole pairs
+it cannot keep up with, as on one host (counted as ``busy`` by the stereo node, docs/live.md).
+Those are allowed; a pair lost on the way (``unpaired``, ``not_tracked``, ``not_received``,
+``timeout``) is not. Up to the first such drop the values are those of the offline run within
+1e-5; after it within 2 um (a tracker that skipped frames starts from an older guess).
 """
 from __future__ import annotations
 
 import os
-import signal
-import subprocess
-import sys
-import threading
 import time
-from pathlib import Path
 
 import pytest
 from live_harness import bag_stamps, compare, offline_from, stereo_dic, warm_kernel_cache
-from netns_harness import WATCH, TwoHosts, multihost_env, unavailable
+from netns_harness import TwoHosts, Watch, multihost_env, split_bag, start, stop, unavailable
 from nodes_helpers import outputs_by_stamp
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -39,104 +44,65 @@ def bag(tmp_path_factory):
     return path
 
 
-class Lines:
-    """The watcher's stdout, read on a thread: the reference, each cloud, the link then."""
-
-    def __init__(self, proc: subprocess.Popen, hosts: TwoHosts) -> None:
-        self.reference: int | None = None
-        self.points: list[int] = []
-        self.link: dict[int, int] = {}  # clouds after the reference -> link bytes then
-        self.ready = threading.Event()
-        self._thread = threading.Thread(target=self._read, args=(proc, hosts), daemon=True)
-        self._thread.start()
-
-    def _read(self, proc, hosts) -> None:
-        for line in proc.stdout:
-            word, *rest = line.split()
-            if word == "ready":
-                self.ready.set()
-            elif word == "reference":
-                self.reference = int(rest[0])
-            elif word == "points":
-                self.points.append(int(rest[0]))
-                if self.reference is not None:
-                    after = sum(s >= self.reference for s in self.points)
-                    self.link[after] = hosts.link_bytes()
-
-
-def _start(hosts: TwoHosts, side: str, cmd, env, log) -> subprocess.Popen:
-    return subprocess.Popen(hosts.command(side, cmd), env=env, stdout=log,
-                            stderr=subprocess.STDOUT, start_new_session=True, text=True)
-
-
-def _stop(procs) -> None:
-    for p in procs:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGINT)
-    for p in procs:
-        try:
-            p.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
-
-
 def test_two_hosts_exchange_no_images_after_the_reference(bag, tmp_path, ros_env):
     reason = unavailable()
     if reason:
         pytest.skip(f"two hosts as network namespaces: {reason}")
     warm_kernel_cache()
+    stamps = bag_stamps(PAIRS, RATE_HZ)
+    reference_pair, stream = split_bag(bag, tmp_path, stamps[1])
     ns = f"/multihost_{os.getpid()}"
     env = multihost_env(ros_env, DOMAIN_ID)
     recorded = tmp_path / "points"
     log = open(tmp_path / "graph.log", "w")  # noqa: SIM115 - closed below
-    procs: list[subprocess.Popen] = []
+    procs = []
     with TwoHosts(DOMAIN_ID) as hosts:
         try:
-            watcher = subprocess.Popen(
-                hosts.command("processing", [sys.executable, str(WATCH), "--namespace", ns,
-                                             "--points", str(recorded)]),
-                env=env, stdout=subprocess.PIPE, stderr=log, text=True,
-                start_new_session=True)
-            procs.append(watcher)
-            lines = Lines(watcher, hosts)
-            assert lines.ready.wait(60), "the watcher did not start"
-            procs.append(_start(hosts, "processing", stereo_dic(
+            watch = Watch(hosts, "processing", ns, env, points=recorded, link=hosts.link_bytes,
+                          stereo=True, stderr=log)
+            procs.append(watch.proc)
+            assert watch.ready.wait(60), "the watcher did not start"
+            procs.append(start(hosts, "processing", stereo_dic(
                 "run", "--processes", "--only", "stereo,strain,gauges", "--namespace", ns),
                 env, log))
-            procs.append(_start(hosts, "camera", stereo_dic(
+            procs.append(start(hosts, "camera", stereo_dic(
                 "run", "--processes", "--only", "trackers", "--namespace", ns), env, log))
             # the player waits for both image subscribers: the left tracker and the stereo
             # node (choosing its reference pair), i.e. for discovery across the link
-            player = _start(hosts, "camera", stereo_dic(
-                "play", str(bag), "--namespace", ns, "--wait-subscribers", "2",
+            player = start(hosts, "camera", stereo_dic(
+                "play", str(reference_pair), "--namespace", ns, "--wait-subscribers", "2",
                 "--wait-timeout", "120"), env, log)
-            assert player.wait(timeout=PAIRS / RATE_HZ + 180) == 0, _tail(tmp_path)
-            deadline = time.monotonic() + 20
-            while time.monotonic() < deadline and lines.points[-1:] != bag_stamps(
-                    PAIRS, RATE_HZ)[-1:]:
+            assert player.wait(timeout=180) == 0, _tail(tmp_path)
+            assert watch.wait_reference(120) == stamps[0], _tail(tmp_path)
+            player = start(hosts, "camera", stereo_dic(  # the trackers' subscriptions only
+                "play", str(stream), "--namespace", ns, "--wait-subscribers", "1"), env, log)
+            assert player.wait(timeout=PAIRS / RATE_HZ + 120) == 0, _tail(tmp_path)
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline and stamps[-1] not in watch.points:
                 time.sleep(0.2)
             time.sleep(2.0)
         finally:
-            _stop(procs[::-1])
+            stop(procs[::-1])
+            watch.done.wait(10)
             log.close()
-    assert lines.reference is not None, _tail(tmp_path)
-    after = [s for s in bag_stamps(PAIRS, RATE_HZ) if s >= lines.reference]
-    assert len(after) >= 40, f"the reference was pair {PAIRS - len(after)}"
-    missing = sorted(set(after) - set(lines.points))
-    assert not missing, f"{len(missing)} pairs after the reference missing: {missing[:5]}\n" \
-        + _tail(tmp_path)
-    last = max(lines.link)
-    per_pair = (lines.link[last] - lines.link[MEASURE_FROM]) / (last - MEASURE_FROM)
+    last = max(watch.link)
+    per_pair = (watch.link[last] - watch.link[MEASURE_FROM]) / (last - MEASURE_FROM)
     print(f"link: {per_pair / 1e3:.1f} kB per pair after the reference = "
           f"{100 * per_pair / IMAGE_PAIR_BYTES:.1f} % of an image pair")
     assert per_pair < 0.1 * IMAGE_PAIR_BYTES, f"{per_pair:.0f} B per pair"
+    missing = sorted(set(stamps) - set(watch.points))
+    drops = {k.removeprefix("dropped_"): int(v) for k, v in watch.stereo.items()
+             if k.startswith("dropped_") and k != "dropped_frames"}
+    print(f"{len(stamps) - len(missing)} of {len(stamps)} pairs delivered; dropped: {drops}")
+    assert drops.get("busy", 0) == len(missing) == sum(drops.values()), (
+        f"{len(missing)} pairs missing, the stereo node dropped {drops}\n" + _tail(tmp_path))
+    assert len(stamps) - len(missing) >= 0.5 * len(stamps), _tail(tmp_path)
     live = outputs_by_stamp(recorded, [f"{ns}/dic/points"])[f"{ns}/dic/points"]
-    offline = offline_from(bag, lines.reference, tmp_path)
-    assert sorted(offline) == after
-    compare(live, offline, after, exact_until=after[-1])
+    offline = offline_from(bag, stamps[0], tmp_path)
+    assert sorted(offline) == stamps
+    delivered = sorted(live)
+    compare(live, offline, delivered, exact_until=(missing[0] if missing else stamps[-1]))
 
 
-def _tail(tmp_path: Path) -> str:
+def _tail(tmp_path) -> str:
     return (tmp_path / "graph.log").read_text(errors="replace")[-3000:]
-
