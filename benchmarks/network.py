@@ -2,8 +2,8 @@
 
 Two "hosts" are two network namespaces of this machine joined by a veth pair limited to
 1 Gbit/s (``test/netns_harness.py``), DDS over UDP between them. Each case writes a synthetic
-stereo bag of a moving plate, starts the graph with default parameters, plays the reference
-pair, then (once the reference is set up) the rest of the stream at the case's rate:
+stereo bag of a moving plate, starts the graph with default parameters, plays the first
+pairs, then (once the reference is set up) the rest of the stream at the case's rate:
 
 - ``one host``: player, trackers, stereo, strain and gauges nodes in one namespace;
 - ``two hosts``: player and trackers (`stereo-dic run --only trackers`) in the camera
@@ -48,7 +48,9 @@ os.environ.setdefault("NUMBA_CACHE_DIR", str(REPO / ".numba_cache"))
 
 RESULTS = REPO / "benchmarks" / "results" / "network.json"
 DOMAIN_ID = 61  # inside the namespaces only: nothing there reaches another graph
-MEASURE_FROM = 3
+MEASURE_FROM = 5
+FIRST = 3  # pairs played before the reference is set up (a player that exits at once cannot
+#            resend what the link lost of its last image)
 CAMERA_TOPICS = [f"{side}/{t}" for side in ("left", "right") for t in (
     "dic/image_header", "dic/track_packed", "dic/image_stats", "camera_info", "image_raw",
     "dic/track")]
@@ -67,7 +69,7 @@ def run_case(bag: Path, folder: Path, *, layout: str, tiles: int, pairs: int,
 
     warm_kernel_cache()
     stamps = bag_stamps(pairs, rate)
-    reference_pair, stream = split_bag(bag, folder, stamps[1])
+    first, stream = split_bag(bag, folder, stamps[FIRST])
     ns = f"/network_{os.getpid()}"
     env = multihost_env(os.environ, DOMAIN_ID)
     far = "camera" if layout == "one host" else "processing"
@@ -96,7 +98,7 @@ def run_case(bag: Path, folder: Path, *, layout: str, tiles: int, pairs: int,
                     *run, *(["--only", only] if only else [])), env, log))
             image_subscribers = (2 if tiles == 1 else 3) + 1  # the monitor's too
             player = start(hosts, "camera", stereo_dic(
-                "play", str(reference_pair), "--namespace", ns, "--wait-subscribers",
+                "play", str(first), "--namespace", ns, "--wait-subscribers",
                 str(image_subscribers), "--wait-timeout", "180"), env, log)
             player.wait(timeout=240)
             if watch.wait_reference(180) is None:
@@ -120,6 +122,7 @@ def run_case(bag: Path, folder: Path, *, layout: str, tiles: int, pairs: int,
             for w in (watch, monitor):
                 w.done.wait(10)
             log.close()
+    stamps = [s for s in stamps if s >= watch.reference]
     return _figures(watch, monitor, stamps, layout=layout, tiles=tiles, rate=rate,
                     stream_link=link_end - link_start, streamed_s=streamed_s)
 

@@ -175,9 +175,10 @@ def stop(procs: Sequence[subprocess.Popen]) -> None:
 
 
 def split_bag(bag: Path, folder: Path, first_ns: int) -> tuple[Path, Path]:
-    """The reference pair (everything stamped before ``first_ns``) and the rest, as bags."""
+    """The first pairs (everything stamped before ``first_ns``: the reference is one of them)
+    and the rest, as bags."""
     from stereo_dic.ros.bag import BagWriter, read_raw
-    parts = (folder / "reference_pair", folder / "stream")
+    parts = (folder / "first_pairs", folder / "stream")
     with BagWriter(parts[0], storage="mcap") as head, BagWriter(parts[1], storage="mcap") as tail:
         for topic, msgtype, stamp, raw in read_raw(bag):
             (head if stamp < first_ns else tail).write_raw(topic, msgtype, raw, stamp)

@@ -4,9 +4,11 @@ joined by a veth pair limited to 1 Gbit/s: the camera host plays a 1224x1024 ste
 strain and gauges nodes (`--only stereo,strain,gauges`) and a subscriber recording
 dic/points. DDS goes over UDP between them; every parameter is the default.
 
-The camera host plays the reference pair first and the rest of the stream once the reference
-is set up (the stereo match takes seconds, and on a loaded machine longer than the graph's
-catch-up window `max_lag_s`), so that every pair after it is tracked in order, as offline.
+The camera host plays the first pairs (one becomes the reference; more than one, since a
+player that exits right after its last image cannot resend what the link lost of it) and the
+rest of the stream once the reference is set up (the stereo match takes seconds, and on a
+loaded machine longer than the graph's catch-up window `max_lag_s`), so that every pair after
+it is tracked in order, as offline.
 After the reference pair the images stay on the camera host: what crosses the link per pair
 (both directions, every byte of the veth's counters: tracks, statistics, headers, requests,
 DDS' own traffic) is below 10 % of one image pair, every pair arrives, and the values are
@@ -33,7 +35,8 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 WIDTH, HEIGHT, RATE_HZ, PAIRS = 1224, 1024, 5.0, 50
 DOMAIN_ID = 61
 IMAGE_PAIR_BYTES = 2 * WIDTH * HEIGHT  # mono8
-MEASURE_FROM = 3  # pairs after the reference before the link is measured (the seeds went)
+MEASURE_FROM = 5  # pairs after the reference before the link is measured (the seeds went)
+FIRST = 3  # pairs played before the reference is set up
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +53,7 @@ def test_two_hosts_exchange_no_images_after_the_reference(bag, tmp_path, ros_env
         pytest.skip(f"two hosts as network namespaces: {reason}")
     warm_kernel_cache()
     stamps = bag_stamps(PAIRS, RATE_HZ)
-    reference_pair, stream = split_bag(bag, tmp_path, stamps[1])
+    first, stream = split_bag(bag, tmp_path, stamps[FIRST])
     ns = f"/multihost_{os.getpid()}"
     env = multihost_env(ros_env, DOMAIN_ID)
     recorded = tmp_path / "points"
@@ -70,10 +73,10 @@ def test_two_hosts_exchange_no_images_after_the_reference(bag, tmp_path, ros_env
             # the player waits for both image subscribers: the left tracker and the stereo
             # node (choosing its reference pair), i.e. for discovery across the link
             player = start(hosts, "camera", stereo_dic(
-                "play", str(reference_pair), "--namespace", ns, "--wait-subscribers", "2",
+                "play", str(first), "--namespace", ns, "--wait-subscribers", "2",
                 "--wait-timeout", "120"), env, log)
             assert player.wait(timeout=180) == 0, _tail(tmp_path)
-            assert watch.wait_reference(120) == stamps[0], _tail(tmp_path)
+            assert watch.wait_reference(120) in stamps[:FIRST - 1], _tail(tmp_path)
             player = start(hosts, "camera", stereo_dic(  # the trackers' subscriptions only
                 "play", str(stream), "--namespace", ns, "--wait-subscribers", "1"), env, log)
             assert player.wait(timeout=PAIRS / RATE_HZ + 120) == 0, _tail(tmp_path)
@@ -90,6 +93,7 @@ def test_two_hosts_exchange_no_images_after_the_reference(bag, tmp_path, ros_env
     print(f"link: {per_pair / 1e3:.1f} kB per pair after the reference = "
           f"{100 * per_pair / IMAGE_PAIR_BYTES:.1f} % of an image pair")
     assert per_pair < 0.1 * IMAGE_PAIR_BYTES, f"{per_pair:.0f} B per pair"
+    stamps = [s for s in stamps if s >= watch.reference]  # the reference and every one after
     missing = sorted(set(stamps) - set(watch.points))
     drops = {k.removeprefix("dropped_"): int(v) for k, v in watch.stereo.items()
              if k.startswith("dropped_") and k != "dropped_frames"}
@@ -98,7 +102,7 @@ def test_two_hosts_exchange_no_images_after_the_reference(bag, tmp_path, ros_env
         f"{len(missing)} pairs missing, the stereo node dropped {drops}\n" + _tail(tmp_path))
     assert len(stamps) - len(missing) >= 0.5 * len(stamps), _tail(tmp_path)
     live = outputs_by_stamp(recorded, [f"{ns}/dic/points"])[f"{ns}/dic/points"]
-    offline = offline_from(bag, stamps[0], tmp_path)
+    offline = offline_from(bag, watch.reference, tmp_path)
     assert sorted(offline) == stamps
     delivered = sorted(live)
     compare(live, offline, delivered, exact_until=(missing[0] if missing else stamps[-1]))

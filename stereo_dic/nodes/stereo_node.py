@@ -11,11 +11,16 @@ The stereo node is the one node that sees both cameras, so it decides (docs/live
    thread (seconds at 5 Mpx, while every subscription keeps being served) and latches the
    result on ``right/dic/seeds``, which the right tracker(s) start from. Trackers that start
    late or restart take the current reference up from these latched topics by themselves.
-2. **Which pairs are tracked.** It pairs the incoming images by stamp and asks each camera's
-   trackers for one stamp at a time on ``<camera>/dic/track_request``
+2. **Which pairs are tracked.** It pairs the images by stamp, from the trackers'
+   announcements (``<camera>/dic/image_header``: the images stay where the cameras are,
+   docs/multihost.md; the image topics are subscribed only while a reference pair is chosen
+   and while the 3D overlay is watched), and asks each camera's trackers for one stamp at a
+   time on ``<camera>/dic/track_request`` (``frame_id`` ``image_statistics``: measure the
+   rig-health image statistics too, on ``<camera>/dic/image_stats``)
    (``stereo_dic.ros.schedule.PairScheduler``), so both cameras track the same stamps; when
    the graph falls behind, whole pairs are dropped (the newest is kept) and counted.
-3. **3D points.** When both cameras' tracks of a pair are in (one cloud per tile), it
+3. **3D points.** When both cameras' tracks of a pair are in (one packed track per tile,
+   ``<camera>/dic/track_packed``: ``nodes/wire.py``), it
    triangulates them on the worker thread and publishes ``dic/points`` (x, y, z, dx, dy, dz,
    zncc = the lower of the two cameras, valid, id) in ``output_frame``, stamped like the pair,
    with one DiagnosticArray per pair on ``/diagnostics`` (valid fraction, epipolar RMS, the

@@ -16,6 +16,11 @@ that both cameras track the same stamps (see docs/live.md).
   ``image_buffer`` of them: the right camera's images wait while the reference pair is
   matched).
 
+- To the stereo node (``nodes/wire.py``, docs/multihost.md): tile 0 announces every image it
+  receives on ``<camera>/dic/image_header`` (without the pixels); every tile sends its track
+  packed on ``<camera>/dic/track_packed`` and the rig-health image statistics of its reference
+  frame and of the frames asked for on ``<camera>/dic/image_stats``.
+
 ``mode: 2d``: no stereo node; the first image is the reference and the tracker tracks the
 newest image whenever it is free (images that waited meanwhile are dropped and counted).
 
