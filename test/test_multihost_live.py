@@ -100,7 +100,9 @@ def test_two_hosts_exchange_no_images_after_the_reference(bag, tmp_path, ros_env
     print(f"{len(stamps) - len(missing)} of {len(stamps)} pairs delivered; dropped: {drops}")
     assert drops.get("busy", 0) == len(missing) == sum(drops.values()), (
         f"{len(missing)} pairs missing, the stereo node dropped {drops}\n" + _tail(tmp_path))
-    assert len(stamps) - len(missing) >= 0.5 * len(stamps), _tail(tmp_path)
+    # enough pairs to measure the link by (a quiet machine delivers nearly all; at a load of
+    # 11 on the two cores 22 of 50 came)
+    assert len(stamps) - len(missing) >= MEASURE_FROM + 10, _tail(tmp_path)
     live = outputs_by_stamp(recorded, [f"{ns}/dic/points"])[f"{ns}/dic/points"]
     offline = offline_from(bag, watch.reference, tmp_path)
     assert sorted(offline) == stamps
