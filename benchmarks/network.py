@@ -178,7 +178,7 @@ def main() -> int:
             bag = Path(tmp) / f"plate_{width}x{height}"
             write_plate_bag(bag, rigid_motions(pairs), width=width, height=height, rate_hz=rate)
             for layout, tiles in layouts:
-                folder = Path(tmp) / f"{width}_{layout.replace(' ', '_')}_{tiles}"
+                folder = Path(tmp) / f"{width}-{layout.replace(' ', '-')}-{tiles}"
                 folder.mkdir()
                 case = run_case(bag, folder, layout=layout, tiles=tiles, pairs=pairs,
                                 rate=rate)

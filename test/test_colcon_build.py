@@ -62,7 +62,8 @@ def test_install_tree_has_the_package_index_and_data(workspace):
     assert (share / "stereo_dic" / "package.xml").read_text() == (REPO / "package.xml"
                                                                   ).read_text()
     assert (share / "ament_index" / "resource_index" / "packages" / "stereo_dic").is_file()
-    for folder, extra in (("launch", []), ("config", ["fastdds_large_images.xml"])):
+    for folder, extra in (("launch", []), ("config", ["fastdds_large_images.xml",
+                                                     "fastdds_multihost.xml"])):
         expected = sorted([p.name for p in (REPO / folder).iterdir()] + extra)
         assert sorted(p.name for p in (share / "stereo_dic" / folder).iterdir()) == expected
     lib = workspace / "install" / "stereo_dic" / "lib" / "stereo_dic"
