@@ -38,7 +38,7 @@ def _nodes(context):
                   else tempfile.mkdtemp(prefix="stereo_dic_state_"))
     state = {"state_dir": state_root, "resume": True}  # each node in state_root/<its name>
 
-    only = {"tracker" if w.strip() in ("trackers", "camera") else w.strip()
+    only = {"tracker" if w.strip() == "trackers" else w.strip()
             for w in LaunchConfiguration("only").perform(context).split(",") if w.strip()}
 
     def node(executable, name, fixed):

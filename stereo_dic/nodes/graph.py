@@ -114,8 +114,7 @@ def with_state(specs: Sequence[NodeSpec], state_root: str | Path | None) -> list
 
 
 #: ``--only`` groups besides the node kinds: ``trackers`` = every tracker (docs/multihost.md)
-GROUPS = {"trackers": ("tracker",), "camera": ("tracker",),
-          "processing": ("stereo", "strain", "gauges", "gauges_fast", "calibration")}
+GROUPS = {"trackers": ("tracker",)}
 
 
 def only(specs: Sequence[NodeSpec], selection: str | None) -> list[NodeSpec]:
