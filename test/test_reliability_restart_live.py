@@ -28,10 +28,12 @@ def _split(bag, first, second, cut_stamp: int) -> None:
             (a if t < cut_stamp else b).write(topic, msg, t)
 
 
-def _play(bag, env, logs) -> None:
+def _play(bag, env, logs, subscribers: int) -> None:
+    """``subscribers`` per image topic: before the reference each camera's tracker and the
+    stereo node (choosing it); after it the tracker alone (docs/multihost.md)."""
     proc = subprocess.run(
         [sys.executable, "-m", "stereo_dic.cli.main", "play", str(bag), "--rate", "0.4",
-         "--wait-subscribers", "2", "--wait-timeout", "60", "--start-delay", "2"],
+         "--wait-subscribers", str(subscribers), "--wait-timeout", "60", "--start-delay", "2"],
         env=env, stdout=logs, stderr=logs, timeout=120)
     assert proc.returncode == 0
 
@@ -58,7 +60,7 @@ def test_killed_tracker_process_resumes_the_same_test(tmp_path, ros_env):
     procs = graph.start_processes(specs, params_file=str(params), env=ros_env, stdout=logs,
                                   stderr=logs)
     try:
-        _play(tmp_path / "first", ros_env, logs)
+        _play(tmp_path / "first", ros_env, logs, 2)
         recorder.spin_until(lambda: len(live) == CUT, 60)
         assert len(live) == CUT, \
             (tmp_path / "nodes.log").read_text()[-3000:]
@@ -69,7 +71,7 @@ def test_killed_tracker_process_resumes_the_same_test(tmp_path, ros_env):
         resumed = replace(specs[0], params={**specs[0].params, "resume": True})
         cmd = graph.process_command(resumed, params_file=str(params))
         procs[0] = subprocess.Popen(cmd, env=ros_env, stdout=logs, stderr=logs)
-        _play(tmp_path / "second", ros_env, logs)
+        _play(tmp_path / "second", ros_env, logs, 1)
         recorder.spin_until(lambda: len(live) == N, 60)
         recorder.spin_until(lambda: False, timeout=1.0)
     finally:
