@@ -38,8 +38,12 @@ def _run(run: LiveRun, pairs: int, rate: float, *, during=None):
 def _nearly_all_as_offline(bag, got, log, tmp_path, pairs, *options):
     after = [s for s in bag_stamps(pairs, RATE_HZ) if s >= got.reference_ns]
     delivered = [s for s in after if s in got.points]
-    assert len(delivered) >= 0.9 * len(after), f"{len(delivered)}/{len(after)}\n{log[-3000:]}"
     gaps = [s for s in after if s not in got.points]
+    stereo = next((v for k, v in got.diagnostics.items() if k.endswith("/stereo_node")), {})
+    drops = {k: v for k, v in stereo.items() if k.startswith("dropped_")}
+    assert len(delivered) >= 0.9 * len(after), (
+        f"{len(delivered)}/{len(after)}; missing {[(s - got.reference_ns) // 10**8 for s in gaps]}"
+        f" pairs after the reference; the stereo node: {drops}\n{log[-3000:]}")
     offline = offline_from(bag, got.reference_ns, tmp_path, *options)
     compare(got.points, offline, delivered, exact_until=gaps[0] if gaps else after[-1])
 
