@@ -974,9 +974,9 @@ class StereoNode(DicNode):
                 state += (": " + " and ".join(f"{s}/camera_info" for s in sorted(
                     self._uncalibrated)) + " has K all zero, the camera driver has no "
                           "calibration yet (calibrate the rig: docs/calibration.md)")
-        elif self.phase == "choose" and self._trackers_missing():
-            state = ("waiting for the trackers of " + ", ".join(self._trackers_missing()) +
-                     f" (subscribers of <camera>/{topics.track_request('')[1:]})")
+        elif self.phase == "choose" and (missing := self._trackers_missing()):
+            state = ("waiting for the trackers of " + ", ".join(missing) + " (subscribed to "
+                     f"<camera>/{topics.track_request('')[1:]} and to their images)")
         elif self.phase == "choose":
             state = "waiting for a complete left/right image pair"
         elif self.phase == "grid":
