@@ -161,3 +161,68 @@ def test_the_trackers_statistics_are_the_stereo_nodes_former_ones(tmp_path, monk
             np.testing.assert_allclose([got.mean, got.gradient, got.sharpness],
                                        [former.mean, former.gradient, former.sharpness],
                                        rtol=RTOL)
+
+
+def test_announcements_are_held_until_someone_subscribes():
+    sent, heard = [], [False]
+    held = wire.HeldAnnouncements(sent.append, lambda: heard[0], kept=3)
+    for k in range(5):
+        held.announce(k)
+    assert sent == [] and held.held == 3  # the newest 3 wait
+    heard[0] = True
+    held.flush()  # the timer's call: a subscriber came while the stream stood still
+    assert sent == [2, 3, 4] and held.held == 0
+    held.announce(5)
+    assert sent == [2, 3, 4, 5]
+
+
+def test_a_new_tracker_announces_the_images_it_got_before_the_stereo_node_heard_it(ros_env,
+                                                                                    monkeypatch):
+    """A tracker (re)started while the stream runs: the images it receives before any stereo
+    node has matched its announcement publisher are announced once one has, in order."""
+    import time
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import Image
+
+    from stereo_dic.nodes.common import RESULT_QOS
+    from stereo_dic.nodes.tracker_node import TrackerNode
+    from stereo_dic.ros.image import array_to_image
+
+    for key, value in ros_env.items():
+        monkeypatch.setenv(key, value)
+    context = Context()
+    rclpy.init(context=context, domain_id=int(ros_env["ROS_DOMAIN_ID"]))
+    executor = SingleThreadedExecutor(context=context)
+    tracker = TrackerNode(name="left_tracker", context=context)
+    camera = rclpy.create_node("camera", namespace="/stereo", context=context)
+    for node in (tracker, camera):
+        executor.add_node(node)
+
+    def spin(seconds, done=lambda: False):
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline and not done():
+            executor.spin_once(timeout_sec=0.05)
+
+    try:
+        images = camera.create_publisher(Image, "/stereo/left/image_raw", RESULT_QOS)
+        spin(10, lambda: images.get_subscription_count() > 0)  # the tracker subscribed
+        assert images.get_subscription_count() > 0
+        pixels = np.zeros((32, 40), np.uint8)
+        for k in range(1, 5):
+            images.publish(array_to_image(pixels, stamp_ns=k * 10**8))
+            spin(0.3)
+        got = []
+        camera.create_subscription(Image, "/stereo/left/dic/image_header",
+                                   lambda m: got.append(stamp_to_ns(m.header.stamp)), RESULT_QOS)
+        spin(10, lambda: len(got) >= 4)
+        images.publish(array_to_image(pixels, stamp_ns=5 * 10**8))
+        spin(5, lambda: len(got) >= 5)
+        assert got == [k * 10**8 for k in range(1, 6)]
+    finally:
+        executor.shutdown()
+        for node in (tracker, camera):
+            node.destroy_node()
+        context.try_shutdown()

@@ -268,3 +268,21 @@ def test_the_limit_follows_tracks_that_become_slower():
     late = [p for p in processed if p.left_ns > 10 * NS]
     assert s.dropped["timeout"] <= 6
     assert len(late) >= 3 and s.limit("left") >= 3 * 3.0
+
+
+def test_a_slow_first_track_from_the_seeds_does_not_end_catching_up():
+    """The right tracker's first track (its reference frame, after the seeds) takes 0.6 s of
+    set-up; after it, it tracks faster than the pairs arrive: every pair of the backlog is
+    tracked, none given up."""
+    s, processed, asked, _ = simulate(
+        80, 0.2, {"left": 0.05, "right": lambda at: 0.6 if at == 2.0 else 0.17},
+        right_ready_at=2.0)
+    assert not s.dropped and not s.notes
+    assert [p.left_ns for p in processed] == [round(k * 0.2 * NS) for k in range(80)]
+
+
+def test_giving_up_catching_up_is_said_with_what_it_cost():
+    s, processed, _, _ = simulate(60, 0.2, {"left": 0.05, "right": 0.23}, right_ready_at=2.0)
+    assert s.dropped["lag"] > 0 and len(s.notes) == 1
+    assert f"{s.dropped['lag']} of them given up" in s.notes[0]
+    assert "the right camera tracked" in s.notes[0]

@@ -916,6 +916,8 @@ class StereoNode(DicNode):
                                 reference_timeout_s=p["wait_timeout_s"])
         for text in self.schedule.expire(now):
             self.notice(text)
+        while self.schedule.notes:
+            self.notice(self.schedule.notes.pop(0))
         self._check_new_trackers()
         ref = self.reference
         missing = self.phase == "choose" and self.rig is not None and self._trackers_missing()

@@ -551,15 +551,23 @@ class TrackerNode(DicNode):
     # (nodes/wire.py, docs/multihost.md: what crosses the network instead of the images)
     def _add_wire_outputs(self, cam: str) -> None:
         if self.tile[0] == 0:  # one announcement per image: tile 0's
-            self.add_output(topics.image_header(cam), Image, RESULT_QOS)
+            topic = topics.image_header(cam)
+            self.add_output(topic, Image, RESULT_QOS)
+            publisher = self.outputs[topic]
+            self._announcements = wire.HeldAnnouncements(
+                lambda m: self.emit(topic, m),
+                lambda: self.bus is not None or publisher.get_subscription_count() > 0)
+            if self.bus is None:
+                self.create_timer(0.1, self.guard(self._announcements.flush, "timer"))
         self.add_output(topics.track_packed(cam), CompressedImage, RESULT_QOS)
         self.add_output(topics.image_stats(cam), CompressedImage, RESULT_QOS)
 
     def _announce_image(self, msg: Image) -> None:
         """Stereo, tile 0: every image received, without its pixels (the stereo node pairs
-        from these), before this tracker's own stamp checks (the stereo node makes them)."""
+        from these), before this tracker's own stamp checks (the stereo node makes them).
+        Live, held while no stereo node has matched the publisher yet (wire.py)."""
         if self.mode == "stereo" and self.tile[0] == 0:
-            self.emit(topics.image_header(self.camera), wire.image_header(msg))
+            self._announcements.announce(wire.image_header(msg))
 
     def _note_stats_request(self, msg: Header) -> None:
         """The stereo node wants the image statistics of this frame too."""

@@ -15,6 +15,9 @@ The stereo node's inputs per pair are small (docs/multihost.md):
 from __future__ import annotations
 
 import zlib
+from collections import deque
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from sensor_msgs.msg import CompressedImage, Image, PointCloud2
@@ -33,6 +36,37 @@ def image_header(msg: Image) -> Image:
     """``msg`` without its pixels (what the stereo node needs of every image)."""
     return Image(header=msg.header, height=msg.height, width=msg.width,
                  encoding=msg.encoding, is_bigendian=msg.is_bigendian, step=msg.step)
+
+
+class HeldAnnouncements:
+    """The announcements a tracker makes while nobody subscribes to them yet, held (the
+    newest ``kept``) and sent once a subscriber is there.
+
+    A tracker that was just (re)started receives images at once, while the stereo node may not
+    have discovered its announcement publisher yet; a volatile message sent then is lost, and
+    its pair never forms. A transient-local topic would also hand its history to a stereo node
+    that restarts, which then published pairs it had published before; this holds only what
+    nobody has received. ROS-free: ``heard()`` says whether a subscriber is matched."""
+
+    def __init__(self, send: Callable[[Any], None], heard: Callable[[], bool],
+                 kept: int = 10) -> None:
+        self._send, self._heard = send, heard
+        self._held: deque = deque(maxlen=kept)
+
+    def announce(self, msg: Any) -> None:
+        self._held.append(msg)
+        self.flush()
+
+    def flush(self) -> None:
+        """Send what is held if a subscriber is there (also called by a timer: the stream may
+        have stopped with announcements still held)."""
+        if self._held and self._heard():
+            while self._held:
+                self._send(self._held.popleft())
+
+    @property
+    def held(self) -> int:
+        return len(self._held)
 
 
 def _xy_crc(x: np.ndarray, y: np.ndarray) -> int:

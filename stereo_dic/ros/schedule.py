@@ -13,7 +13,10 @@ Two regimes:
   are ready, is asked for them oldest first, so the start of a test is not lost. It ends when
   the backlog is worked off, or as soon as it is clear that the graph cannot catch up: over
   ``CATCH_UP_CHECK_S`` of stream with both cameras ready one of them tracked fewer pairs than
-  arrived, or pairs fall out of ``max_lag_s``.
+  arrived, or pairs fall out of ``max_lag_s``. A camera's window starts after its reference
+  frame's track: that one includes the tracker's set-up (the seeds, the reference's
+  interpolation), which says nothing about the rate it tracks at. Giving up is said in
+  ``notes``.
 - **Live**: a free camera is first asked for a pair the other camera has started, else for
   the newest pair, but never more than one pair ahead of the other camera. Both cameras thus
   track the same, newest pairs, and latency stays bounded when the graph is too slow.
@@ -93,6 +96,7 @@ class PairScheduler:
         self.catching_up = False
         self.latest: Pair | None = None  # the newest pair (the candidate reference)
         self.dropped: Counter[str] = Counter()
+        self.notes: list[str] = []  # what the scheduler decided by itself, for the node to say
         self.processed = 0
         self._tracked = {s: 0 for s in SIDES}  # tracks answered, per camera
         self.track_times: dict[str, deque[float]] = {s: deque(maxlen=TRACK_TIMES)
@@ -188,6 +192,8 @@ class PairScheduler:
         entry.done.add(side)
         self.in_flight[side] = None
         self._tracked[side] += 1
+        if entry is self._reference and self.catching_up:
+            self._start_window(self._newest_ns)  # the rate is judged from the next track on
         if len(entry.done) < len(SIDES):
             return None
         self.backlog.remove(entry)
@@ -318,7 +324,8 @@ class PairScheduler:
         for entry in late:
             self._drop(entry, "lag")
         if late and all(self.ready.values()) and self.catching_up:
-            self._give_up_catching_up()
+            self._give_up_catching_up(f"pairs fell out of max_lag_s "
+                                      f"({self.max_lag_ns / NS_PER_S:g} s)")
         self.backlog.append(_Entry(pair))
 
     def _check_catching_up(self, newest_ns: int) -> None:
@@ -327,23 +334,32 @@ class PairScheduler:
         self._window_arrived += 1
         if newest_ns - self._window_start_ns < CATCH_UP_CHECK_S * NS_PER_S:
             return
-        if any(self.ready[s] and self._tracked[s] - self._window_tracked[s] <
-               self._window_arrived for s in SIDES):
-            self._give_up_catching_up()
+        slow = [s for s in SIDES if self.ready[s] and
+                self._tracked[s] - self._window_tracked[s] < self._window_arrived]
+        if slow:
+            side = slow[0]
+            self._give_up_catching_up(
+                f"the {side} camera tracked {self._tracked[side] - self._window_tracked[side]}"
+                f" pairs in {CATCH_UP_CHECK_S:g} s of stream while {self._window_arrived} "
+                "arrived")
         self._start_window(newest_ns)
 
     def _start_window(self, newest_ns: int) -> None:
         self._window_start_ns, self._window_tracked = newest_ns, dict(self._tracked)
         self._window_arrived = 0
 
-    def _give_up_catching_up(self) -> None:
+    def _give_up_catching_up(self, why: str) -> None:
         """The graph cannot catch up: live from now on, and the pairs only one camera started
         (the backlog the other would need seconds for) are given up."""
         self.catching_up = False
         busy = {id(e) for e in self.in_flight.values() if e is not None}
-        for entry in [e for e in self.backlog if e.asked and len(e.asked) < len(SIDES)
-                      and id(e) not in busy]:
+        given_up = [e for e in self.backlog if e.asked and len(e.asked) < len(SIDES)
+                    and id(e) not in busy]
+        for entry in given_up:
             self._drop(entry, "lag")
+        self.notes.append(f"the graph could not catch up with the pairs that arrived while the "
+                          f"reference was set up ({why}): {len(given_up)} of them given up, the "
+                          "newest pairs tracked from now on")
 
     def _drop(self, entry: _Entry, cause: str) -> None:
         self.backlog.remove(entry)
