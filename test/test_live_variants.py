@@ -39,11 +39,9 @@ def _nearly_all_as_offline(bag, got, log, tmp_path, pairs, *options):
     after = [s for s in bag_stamps(pairs, RATE_HZ) if s >= got.reference_ns]
     delivered = [s for s in after if s in got.points]
     gaps = [s for s in after if s not in got.points]
-    stereo = next((v for k, v in got.diagnostics.items() if k.endswith("/stereo_node")), {})
-    drops = {k: v for k, v in stereo.items() if k.startswith("dropped_")}
     assert len(delivered) >= 0.9 * len(after), (
         f"{len(delivered)}/{len(after)}; missing {[(s - got.reference_ns) // 10**8 for s in gaps]}"
-        f" pairs after the reference; the stereo node: {drops}\n{log[-3000:]}")
+        f" pairs after the reference; the stereo node: {_drops(got)}\n{log[-3000:]}")
     offline = offline_from(bag, got.reference_ns, tmp_path, *options)
     compare(got.points, offline, delivered, exact_until=gaps[0] if gaps else after[-1])
 
@@ -110,11 +108,18 @@ def test_a_tracker_killed_mid_stream_is_restarted_and_rejoins(bag, tmp_path, ros
     late = [s for s in after if s >= back]
     delivered = [s for s in late if s in got.points]
     missing = [i for i, s in enumerate(late) if s not in got.points]
-    assert len(delivered) >= 0.9 * len(late), \
-        f"{len(delivered)}/{len(late)}, missing pairs {missing} after the return\n{log[-3000:]}"
+    assert len(delivered) >= 0.9 * len(late), (
+        f"{len(delivered)}/{len(late)}, missing pairs {missing} after the return; the stereo "
+        f"node: {_drops(got)}\n{log[-3000:]}")
     offline = offline_from(bag, got.reference_ns, tmp_path)
     # the restarted tracker started again from the reference, not from the last frame
     compare(got.points, offline, delivered, exact_until=None)
+
+
+def _drops(got) -> dict:
+    """The stereo node's dropped pairs by cause, as its last /diagnostics said."""
+    stereo = next((v for k, v in got.diagnostics.items() if k.endswith("/stereo_node")), {})
+    return {k: v for k, v in stereo.items() if k.startswith("dropped_")}
 
 
 def _record_tracks(run: LiveRun, camera: str, into: list[tuple[float, int]]) -> None:

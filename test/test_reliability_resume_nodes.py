@@ -179,3 +179,28 @@ def test_a_restarted_stereo_node_keeps_the_reference(frames, tmp_path):
     assert sorted(g.points) == [frames[k][0] for k in range(N)]
     for stamp, msg in g.points.items():
         _same(straight.points[stamp], msg)
+
+
+def test_a_resumed_right_tracker_awaits_nothing_when_the_latched_reference_comes_again(
+        frames, tmp_path):
+    """Live, a resumed right tracker then receives the stereo node's latched reference image
+    and seeds: the reference it already has, so it neither starts again nor waits (its
+    'still waiting for right/dic/seeds' warning would send the operator looking for a stereo
+    node that is running)."""
+    first = Graph(frames, tmp_path / "state")
+    latched = {}
+    first.g.bus.listeners.append(lambda topic, msg: latched.setdefault(topic, msg) if topic in (
+        f"{NS}/right/dic/reference_image", f"{NS}/right/dic/seeds") else None)
+    for k in range(CUT):
+        first.pair(k)
+    first.close()
+    second = Graph(frames, tmp_path / "state", resume=True)
+    right = second.g.node("right_tracker")
+    tracker = right.tracker
+    for topic in (f"{NS}/right/dic/reference_image", f"{NS}/right/dic/seeds"):
+        second.g.deliver(topic, latched[topic])
+    assert right.tracker is tracker and right._wait.what == ""
+    for k in range(CUT, N):
+        second.pair(k)
+    second.close()
+    assert sorted(second.points) == [frames[k][0] for k in range(CUT, N)]

@@ -11,7 +11,7 @@ from __future__ import annotations
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stereo_dic.ros.schedule import SIDES, Pair, PairScheduler
+from stereo_dic.ros.schedule import LIVE_QUEUE, SIDES, Pair, PairScheduler
 
 NS = 1_000_000_000
 
@@ -40,8 +40,8 @@ def simulate(frames: int, period: float, busy: dict[str, float], *, lose=(),
         while arrivals and arrivals[0] <= t:
             k = round(arrivals.pop(0) / period)
             stamp = round(k * period * NS)
-            s.image("left", stamp)
-            s.image("right", stamp + right_offset_ns(k, jitter_s))
+            s.image("left", stamp, t)
+            s.image("right", stamp + right_offset_ns(k, jitter_s), t)
             if k == 0:
                 s.begin(Pair(0, 0), t, ready=("left",) + (("right",) if ready_right else ()))
                 for side in SIDES if ready_right else ("left",):
@@ -183,7 +183,9 @@ def test_invariants_hold_for_any_timing(period, left, right, lose, right_ready_a
         assert p.left_ns in asked["left"] or p.left_ns == 0
         assert p.right_ns in asked["right"] or p.right_ns == 0
     assert accounted(s, 30, processed) == 30
-    assert worst <= 3  # live: the pair each camera works on and the newest
+    # live: the pair each camera works on and those that may wait (LIVE_QUEUE while the graph
+    # keeps up on average, else the newest)
+    assert worst <= 2 + LIVE_QUEUE
 
 
 @settings(max_examples=30, deadline=None)
@@ -212,7 +214,7 @@ def test_invariants_hold_for_a_free_running_camera_within_the_slop(period, left,
         frames = {round(st_ / NS / period) for st_ in asked[side]}
         assert len(frames) == len(asked[side])
     assert accounted(s, 30, processed) in (29, 30)
-    assert worst <= 3
+    assert worst <= 2 + LIVE_QUEUE
 
 
 def test_a_free_running_camera_is_paired_and_tracked_to_the_end():
@@ -286,3 +288,28 @@ def test_giving_up_catching_up_is_said_with_what_it_cost():
     assert s.dropped["lag"] > 0 and len(s.notes) == 1
     assert f"{s.dropped['lag']} of them given up" in s.notes[0]
     assert "the right camera tracked" in s.notes[0]
+
+
+def _bursty(seed: int, usual: float, burst: float, every: int):
+    """Track times of a camera on cores shared with other nodes: usually ``usual`` s, one
+    request in ``every`` (at random) ``burst`` s."""
+    import random
+    rng = random.Random(seed)
+    return lambda at: burst if rng.random() < 1 / every else usual
+
+
+def test_a_graph_that_keeps_up_on_average_works_off_a_moments_slowness():
+    """Pairs every 0.2 s; a camera's tracks usually take 0.15 s, one in twenty 0.45 s (another
+    node's burst of work on the same cores): the pairs that arrive meanwhile wait and are
+    worked off. With only the newest waiting, 16 of these 300 pairs were lost."""
+    s, processed, _, worst = simulate(300, 0.2, {"left": _bursty(1, 0.15, 0.45, 20),
+                                                 "right": _bursty(2, 0.15, 0.45, 20)},
+                                      timeout_s=0)
+    assert len(processed) >= 298 and set(s.dropped) <= {"busy"}
+    assert worst <= 2 + LIVE_QUEUE
+
+
+def test_a_graph_too_slow_on_average_keeps_only_the_newest_pair_waiting():
+    s, processed, _, worst = simulate(300, 0.2, {"left": 0.24, "right": 0.22}, timeout_s=0)
+    assert s.dropped["busy"] > 30 and worst <= 3  # latency stays at about one pair
+    assert processed[-1].left_ns >= round(297 * 0.2 * NS)

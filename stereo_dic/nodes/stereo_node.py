@@ -521,7 +521,7 @@ class StereoNode(DicNode):
             self.health.warnings = stale
             self.get_logger().warning(stale[0], throttle_duration_sec=5.0)
         self._first_seen.setdefault(stamp, now_s())
-        self.schedule.image(side, stamp)
+        self.schedule.image(side, stamp, self._now())
         self._warn_if_unpaired()
         self._advance()
 

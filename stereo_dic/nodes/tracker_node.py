@@ -396,6 +396,7 @@ class TrackerNode(DicNode):
             return
         if stamp == self.reference_ns and (seeds is None or _same_seeds(seeds,
                                                                         self._seeds_in_use)):
+            self._set_waiting("")  # the one in use (a resumed tracker): nothing is awaited
             return
         self._seeds_in_use = seeds
         self._begin_reference(ref, seeds)

@@ -18,13 +18,19 @@ Two regimes:
   interpolation), which says nothing about the rate it tracks at. Giving up is said in
   ``notes``.
 - **Live**: a free camera is first asked for a pair the other camera has started, else for
-  the newest pair, but never more than one pair ahead of the other camera. Both cameras thus
-  track the same, newest pairs, and latency stays bounded when the graph is too slow.
+  the oldest pair that may still wait, but never more than one pair ahead of the other
+  camera. Both cameras thus track the same pairs, and latency stays bounded when the graph is
+  too slow. While the graph keeps up on average (each camera's median track time below the
+  median interval between pairs, by the wall clock), up to ``LIVE_QUEUE`` pairs nobody has
+  started may wait: a moment's slowness (another node's burst of work on the same cores) is
+  worked off instead of costing pairs. Otherwise only the newest waits, so a graph that is
+  too slow keeps its latency at about one pair.
 
 What is dropped, always whole pairs, and counted by cause:
 
-- ``busy``: live, a pair no camera has started when a newer pair arrives while a camera is
-  still working (the graph is behind; the newest pair is the one worth tracking);
+- ``busy``: live, a pair no camera has started when newer pairs arrive while a camera is
+  still working, beyond the pairs that may wait (the graph is behind; the newest pairs are
+  the ones worth tracking);
 - ``lag``: a pair some camera has not started ``max_lag_s`` after a newer pair's stamp, or
   that only one camera had started when catching up was given up;
 - ``timeout``: a pair whose requested track has not come within the time limit after the
@@ -49,6 +55,7 @@ from __future__ import annotations
 
 from collections import Counter, OrderedDict, deque
 from dataclasses import dataclass, field
+from statistics import median
 
 from stereo_dic.ros.sync import PairSynchronizer, Stamped
 
@@ -61,6 +68,8 @@ AUTO_FLOOR_S = 2.0  # ... and never less
 AUTO_STREAM_FACTOR = 4.0  # by the stream's stamps, the automatic limit is this much longer
 # (a bag played slower than real time runs its stamps ahead of the wall clock)
 ASKED_KEPT = 8  # recent requests per camera whose late answers are still timed
+LIVE_QUEUE = 3  # live, pairs nobody started that may wait while the graph keeps up on average
+ARRIVALS_KEPT = 11  # wall-clock arrival times of the last pairs (10 intervals)
 
 
 @dataclass(frozen=True)
@@ -102,6 +111,8 @@ class PairScheduler:
         self.track_times: dict[str, deque[float]] = {s: deque(maxlen=TRACK_TIMES)
                                                      for s in SIDES}
         self._asked: dict[str, OrderedDict[int, float]] = {s: OrderedDict() for s in SIDES}
+        self._arrivals: deque[float] = deque(maxlen=ARRIVALS_KEPT)  # of pairs, wall clock
+        self._now: float | None = None  # of the image being added
         self._newest_ns = 0
         self._start_window(0)
 
@@ -116,8 +127,10 @@ class PairScheduler:
         self.reference_timeout_s = max(float(reference_timeout_s), self.timeout_s)
 
     # ------------------------------------------------------------------ inputs
-    def image(self, side: str, stamp_ns: int) -> None:
-        """An image arrived (stamps of one camera must grow; older ones are refused)."""
+    def image(self, side: str, stamp_ns: int, now: float | None = None) -> None:
+        """An image arrived (at ``now`` by the wall clock: live, the pairs' arrival rate is
+        measured; stamps of one camera must grow; older ones are refused)."""
+        self._now = now
         (self._sync.add_left if side == "left" else self._sync.add_right)(stamp_ns, None)
 
     def end_of_streams(self) -> None:
@@ -238,9 +251,22 @@ class PairScheduler:
             return None  # one pair ahead of the other camera at most
         if not self._behind():
             return untouched[0]  # both cameras free: nothing is late, lose nothing
-        for entry in untouched[:-1]:
-            self._drop(entry, "busy")  # the newest is the one worth tracking
-        return untouched[-1]
+        stale = untouched[:max(0, len(untouched) - self._may_wait())]
+        for entry in stale:
+            self._drop(entry, "busy")  # the newest are the ones worth tracking
+        return untouched[len(stale)]
+
+    def _may_wait(self) -> int:
+        """Live: how many pairs nobody has started may wait for a camera (the newest ones):
+        ``LIVE_QUEUE`` while every camera's median track time is below the median interval
+        between the pairs' arrivals (the graph keeps up on average), else 1."""
+        times = list(self._arrivals)
+        if len(times) < 4:
+            return 1
+        period = median([b - a for a, b in zip(times[:-1], times[1:], strict=True)])
+        keeping_up = all(len(self.track_times[s]) >= 3 and median(self.track_times[s]) < period
+                         for s in SIDES)
+        return LIVE_QUEUE if keeping_up else 1
 
     def _behind(self) -> bool:
         """Some ready camera is still working on a request: pairs that nobody started are
@@ -306,13 +332,16 @@ class PairScheduler:
         pair = Pair(left.stamp_ns, right.stamp_ns)
         self.latest = pair
         self._newest_ns = max(self._newest_ns, pair.left_ns)
+        if self._now is not None:
+            self._arrivals.append(self._now)
         if not self.active:
             return
         if self.catching_up and all(self.ready.values()):
             self._check_catching_up(pair.left_ns)
         if not self.catching_up and self._behind():
-            for entry in [e for e in self.backlog if not e.asked]:
-                self._drop(entry, "busy")  # never started, and a newer pair is here
+            waiting = [e for e in self.backlog if not e.asked]
+            for entry in waiting[:max(0, len(waiting) + 1 - self._may_wait())]:
+                self._drop(entry, "busy")  # never started, and newer pairs are here
         for side in SIDES:
             entry = self.in_flight[side]
             if entry is not None and self.ready[side] and side in entry.asked_at_ns and \
@@ -367,3 +396,4 @@ class PairScheduler:
         for side in SIDES:
             if self.in_flight[side] is entry:
                 self.in_flight[side] = None
+
