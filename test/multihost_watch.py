@@ -7,8 +7,9 @@
 ``--count``: raw subscriptions that count each topic's messages and serialized bytes (what a
 process of this side receives of them), printed as one ``counts <json>`` line at the end, and
 ``image <stamp> <monotonic s>`` for every left image (the start of the latency).
-``--stereo``: the stereo node's last status on /diagnostics (its pairs dropped by cause), as
-one ``stereo <json>`` line at the end.
+``--stereo``: the stereo node's last status on /diagnostics (its pairs dropped by cause) and
+its pace (``pace_<key>``: the share tracked, each camera's median track time), as one
+``stereo <json>`` line at the end.
 Runs until SIGINT or SIGTERM.
 """
 from __future__ import annotations
@@ -91,8 +92,11 @@ def main() -> int:
         def on_diagnostics(msg) -> None:
             for status in msg.status:
                 if status.name == f"{ns}/stereo_node":
+                    pace = {k: v for k, v in stereo.items() if k.startswith("pace_")}
                     stereo.clear()
-                    stereo.update({kv.key: kv.value for kv in status.values})
+                    stereo.update({**pace, **{kv.key: kv.value for kv in status.values}})
+                elif status.name == f"{ns}/stereo_node/pace":  # its measured track times
+                    stereo.update({f"pace_{kv.key}": kv.value for kv in status.values})
 
         node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics,
                                  qos.results_qos())

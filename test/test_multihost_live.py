@@ -14,12 +14,12 @@ After the reference pair the images stay on the camera host: what crosses the li
 DDS' own traffic) is below 10 % of one image pair, every pair arrives, and the values are
 those of `stereo-dic process` (the same graph on one host) within 1e-5.
 
-"Every pair arrives" is about the network: 12,221 points per camera at 5 Hz is about what
-this 2-core machine tracks when it is quiet, and on a loaded one the graph drops whole pairs
-it cannot keep up with, as on one host (counted as ``busy`` by the stereo node, docs/live.md).
-Those are allowed; a pair lost on the way (``unpaired``, ``not_tracked``, ``not_received``,
-``timeout``) is not. Up to the first such drop the values are those of the offline run within
-1e-5; after it within 2 um (a tracker that skipped frames starts from an older guess).
+Every pair after the reference is delivered: at 12,221 points per camera and 5 Hz the
+trackers take 130-170 ms of the 200 ms between pairs on this quiet 2-core machine, and the
+pairs that arrive during a moment's slowness wait and are worked off (docs/live.md, pacing).
+On a machine loaded by other work the graph drops whole pairs it cannot keep up with
+(``busy``): the test then fails and says so, with the stereo node's drops by cause and its
+measured track times.
 """
 from __future__ import annotations
 
@@ -97,17 +97,16 @@ def test_two_hosts_exchange_no_images_after_the_reference(bag, tmp_path, ros_env
     missing = sorted(set(stamps) - set(watch.points))
     drops = {k.removeprefix("dropped_"): int(v) for k, v in watch.stereo.items()
              if k.startswith("dropped_") and k != "dropped_frames"}
-    print(f"{len(stamps) - len(missing)} of {len(stamps)} pairs delivered; dropped: {drops}")
-    assert drops.get("busy", 0) == len(missing) == sum(drops.values()), (
-        f"{len(missing)} pairs missing, the stereo node dropped {drops}\n" + _tail(tmp_path))
-    # enough pairs to measure the link by (a quiet machine delivers nearly all; at a load of
-    # 11 on the two cores 22 of 50 came)
-    assert len(stamps) - len(missing) >= MEASURE_FROM + 10, _tail(tmp_path)
+    pace = {k.removeprefix("pace_"): v for k, v in watch.stereo.items() if k.startswith("pace_")}
+    print(f"{len(stamps) - len(missing)} of {len(stamps)} pairs delivered; dropped: {drops}; "
+          f"missing (pairs after the reference): {[stamps.index(s) for s in missing]}; "
+          f"pace: {pace}")
+    assert not missing, (f"{len(missing)} pairs missing, the stereo node dropped {drops} "
+                         f"(busy: the machine could not keep up; pace {pace})\n" + _tail(tmp_path))
     live = outputs_by_stamp(recorded, [f"{ns}/dic/points"])[f"{ns}/dic/points"]
     offline = offline_from(bag, watch.reference, tmp_path)
     assert sorted(offline) == stamps
-    delivered = sorted(live)
-    compare(live, offline, delivered, exact_until=(missing[0] if missing else stamps[-1]))
+    compare(live, offline, stamps, exact_until=stamps[-1])
 
 
 def _tail(tmp_path) -> str:
