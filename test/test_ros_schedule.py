@@ -11,7 +11,7 @@ from __future__ import annotations
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stereo_dic.ros.schedule import LIVE_QUEUE, SIDES, Pair, PairScheduler
+from stereo_dic.ros.schedule import LIVE_WAIT_S, SIDES, Pair, PairScheduler
 
 NS = 1_000_000_000
 
@@ -183,9 +183,9 @@ def test_invariants_hold_for_any_timing(period, left, right, lose, right_ready_a
         assert p.left_ns in asked["left"] or p.left_ns == 0
         assert p.right_ns in asked["right"] or p.right_ns == 0
     assert accounted(s, 30, processed) == 30
-    # live: the pair each camera works on and those that may wait (LIVE_QUEUE while the graph
-    # keeps up on average, else the newest)
-    assert worst <= 2 + LIVE_QUEUE
+    # live: the pair each camera works on and those that may wait (LIVE_WAIT_S of stream while
+    # the graph keeps up on average, else the newest)
+    assert worst <= 3 + LIVE_WAIT_S / period
 
 
 @settings(max_examples=30, deadline=None)
@@ -214,7 +214,7 @@ def test_invariants_hold_for_a_free_running_camera_within_the_slop(period, left,
         frames = {round(st_ / NS / period) for st_ in asked[side]}
         assert len(frames) == len(asked[side])
     assert accounted(s, 30, processed) in (29, 30)
-    assert worst <= 2 + LIVE_QUEUE
+    assert worst <= 3 + LIVE_WAIT_S / period
 
 
 def test_a_free_running_camera_is_paired_and_tracked_to_the_end():
@@ -301,15 +301,64 @@ def _bursty(seed: int, usual: float, burst: float, every: int):
 def test_a_graph_that_keeps_up_on_average_works_off_a_moments_slowness():
     """Pairs every 0.2 s; a camera's tracks usually take 0.15 s, one in twenty 0.45 s (another
     node's burst of work on the same cores): the pairs that arrive meanwhile wait and are
-    worked off. With only the newest waiting, 16 of these 300 pairs were lost."""
+    worked off: none is lost. With only the newest waiting, 16 of these 300 were."""
     s, processed, _, worst = simulate(300, 0.2, {"left": _bursty(1, 0.15, 0.45, 20),
                                                  "right": _bursty(2, 0.15, 0.45, 20)},
                                       timeout_s=0)
-    assert len(processed) >= 298 and set(s.dropped) <= {"busy"}
-    assert worst <= 2 + LIVE_QUEUE
+    assert len(processed) == 300 and not s.dropped
+    assert worst <= 3 + LIVE_WAIT_S / 0.2
 
 
 def test_a_graph_too_slow_on_average_keeps_only_the_newest_pair_waiting():
     s, processed, _, worst = simulate(300, 0.2, {"left": 0.24, "right": 0.22}, timeout_s=0)
     assert s.dropped["busy"] > 30 and worst <= 3  # latency stays at about one pair
     assert processed[-1].left_ns >= round(297 * 0.2 * NS)
+
+
+def test_a_restarted_trackers_first_announcements_are_worked_off():
+    """The right tracker dies with pair 10 in flight and comes back: the images it received
+    before the stereo node found it are announced at once (9 headers in a burst, 1.1-1.9 s);
+    it answers pair 10 (never received) at once, then it is asked for those 9 oldest first, and
+    since it tracks faster than the pairs arrive none is lost and the graph is live again."""
+    period, took = 0.2, 0.1
+    s = PairScheduler(timeout_s=0)
+    processed = []
+
+    def arrive(side, k, t):
+        s.image(side, round(k * period * NS), t)
+
+    def work(t):  # every camera free answers its request `took` s later (in this order)
+        for side, pair in s.requests(t):
+            done = s.track(side, pair.stamp(side), t + took)
+            if done is not None:
+                processed.append(round(done.left_ns / NS / period))
+
+    for k in range(10):  # tracking, both cameras quick
+        t = k * period
+        arrive("left", k, t)
+        arrive("right", k, t)
+        if k == 0:
+            s.begin(Pair(0, 0), t, ready=SIDES)
+            s.track("left", 0, t + took)
+            s.track("right", 0, t + took)
+        work(t)
+    t = 10 * period
+    arrive("left", 10, t)
+    arrive("right", 10, t)
+    asked = dict(s.requests(t))
+    assert s.track("left", asked["left"].left_ns, t + took) is None  # right: killed
+    for k in range(11, 20):  # only the left camera's images pair... with nothing
+        arrive("left", k, k * period)
+    t = 20 * period
+    for k in range(11, 20):  # the restarted tracker's held announcements, at once
+        arrive("right", k, t)
+    assert s.track("right", round(10 * period * NS), t) == Pair(2 * NS, 2 * NS)  # not tracked
+    for k in range(20, 40):
+        t = k * period
+        arrive("left", k, t)
+        arrive("right", k, t)
+        for _ in range(3):  # a camera may answer and be asked again within one period
+            work(t)
+            t += took
+    assert not s.dropped
+    assert processed == [k for k in range(1, 40) if k != 10]  # 10: answered not tracked

@@ -21,10 +21,11 @@ Two regimes:
   the oldest pair that may still wait, but never more than one pair ahead of the other
   camera. Both cameras thus track the same pairs, and latency stays bounded when the graph is
   too slow. While the graph keeps up on average (each camera's median track time below the
-  median interval between pairs, by the wall clock), up to ``LIVE_QUEUE`` pairs nobody has
-  started may wait: a moment's slowness (another node's burst of work on the same cores) is
-  worked off instead of costing pairs. Otherwise only the newest waits, so a graph that is
-  too slow keeps its latency at about one pair.
+  mean interval between the last pairs, by the wall clock), the pairs nobody has started
+  may wait up to ``LIVE_WAIT_S`` of stream: a moment's slowness (another node's burst of
+  work on the same cores), or the images a restarted tracker announces at once when the
+  stereo node has found it, are worked off instead of costing pairs. Otherwise only the
+  newest waits, so a graph that is too slow keeps its latency at about one pair.
 
 What is dropped, always whole pairs, and counted by cause:
 
@@ -68,8 +69,10 @@ AUTO_FLOOR_S = 2.0  # ... and never less
 AUTO_STREAM_FACTOR = 4.0  # by the stream's stamps, the automatic limit is this much longer
 # (a bag played slower than real time runs its stamps ahead of the wall clock)
 ASKED_KEPT = 8  # recent requests per camera whose late answers are still timed
-LIVE_QUEUE = 3  # live, pairs nobody started that may wait while the graph keeps up on average
-ARRIVALS_KEPT = 11  # wall-clock arrival times of the last pairs (10 intervals)
+LIVE_WAIT_S = 2.0  # live, how long (of stream) a pair nobody started may wait while the graph
+# keeps up on average
+ARRIVALS_KEPT = 21  # wall-clock arrival times of the last pairs: their mean interval (a burst
+# of pairs, e.g. a restarted tracker's first announcements, does not change it)
 
 
 @dataclass(frozen=True)
@@ -251,22 +254,29 @@ class PairScheduler:
             return None  # one pair ahead of the other camera at most
         if not self._behind():
             return untouched[0]  # both cameras free: nothing is late, lose nothing
-        stale = untouched[:max(0, len(untouched) - self._may_wait())]
+        stale = self._past_waiting(untouched[:-1], untouched[-1].pair.left_ns)
         for entry in stale:
             self._drop(entry, "busy")  # the newest are the ones worth tracking
         return untouched[len(stale)]
 
-    def _may_wait(self) -> int:
-        """Live: how many pairs nobody has started may wait for a camera (the newest ones):
-        ``LIVE_QUEUE`` while every camera's median track time is below the median interval
-        between the pairs' arrivals (the graph keeps up on average), else 1."""
-        times = list(self._arrivals)
+    def _past_waiting(self, waiting: list[_Entry], newest_ns: int) -> list[_Entry]:
+        """Live: of the pairs nobody has started (oldest first), those that may wait no longer
+        now that the pair of ``newest_ns`` is here: while the graph keeps up on average, those
+        more than ``LIVE_WAIT_S`` of stream older; else all of them."""
+        if not self._keeping_up():
+            return waiting
+        oldest_ns = newest_ns - LIVE_WAIT_S * NS_PER_S
+        return [e for e in waiting if e.pair.left_ns < oldest_ns]
+
+    def _keeping_up(self) -> bool:
+        """Every camera's median track time is below the mean interval between the last
+        pairs' arrivals (wall clock)."""
+        times = self._arrivals
         if len(times) < 4:
-            return 1
-        period = median([b - a for a, b in zip(times[:-1], times[1:], strict=True)])
-        keeping_up = all(len(self.track_times[s]) >= 3 and median(self.track_times[s]) < period
-                         for s in SIDES)
-        return LIVE_QUEUE if keeping_up else 1
+            return False
+        period = (times[-1] - times[0]) / (len(times) - 1)
+        return all(len(self.track_times[s]) >= 3 and median(self.track_times[s]) < period
+                   for s in SIDES)
 
     def _behind(self) -> bool:
         """Some ready camera is still working on a request: pairs that nobody started are
@@ -340,7 +350,7 @@ class PairScheduler:
             self._check_catching_up(pair.left_ns)
         if not self.catching_up and self._behind():
             waiting = [e for e in self.backlog if not e.asked]
-            for entry in waiting[:max(0, len(waiting) + 1 - self._may_wait())]:
+            for entry in self._past_waiting(waiting, pair.left_ns):
                 self._drop(entry, "busy")  # never started, and newer pairs are here
         for side in SIDES:
             entry = self.in_flight[side]
