@@ -1,7 +1,7 @@
 """`stereo-dic make-bag calibration` -> `stereo-dic calibrate` against the bag's truth.json.
 
 End to end through the command line (``stereo_dic.cli.main.main``): the rendered bag, the bag
-reader, detection, view management, the bundle adjustment and the YAML files. The issue-5
+reader, detection, view management, the bundle adjustment and the YAML files. The calibration
 targets (fx, fy within 0.1 %, cx, cy within 0.5 px, baseline within 0.1 %, stereo rotation
 within 0.01 deg, stereo rms < 0.05 px) are checked on bags of a wide-angle rig
 (``--distance 0.2``: fx = 985 px at 640 px, a 36 deg field). On the default demo rig

@@ -1,4 +1,4 @@
-"""Issue 9 wiring: live overlay topics of the nodes, what `process` records, `--export`, demo.
+"""The overlays' wiring: live overlay topics of the nodes, what `process` records, `--export`, demo.
 
 The overlays are checked in-process on the offline graph (the same node objects as live):
 rate (per second of the image stamps offline), size, encoding and the colour of a point whose

@@ -287,7 +287,7 @@ def test_giving_up_catching_up_is_said_with_what_it_cost():
     s, processed, _, _ = simulate(60, 0.2, {"left": 0.05, "right": 0.23}, right_ready_at=2.0)
     assert s.dropped["lag"] > 0 and len(s.notes) == 1
     assert f"{s.dropped['lag']} of them given up" in s.notes[0]
-    assert "the right camera tracked" in s.notes[0]
+    assert "the right camera had" in s.notes[0]
 
 
 def _bursty(seed: int, usual: float, burst: float, every: int):
@@ -362,3 +362,14 @@ def test_a_restarted_trackers_first_announcements_are_worked_off():
             t += took
     assert not s.dropped
     assert processed == [k for k in range(1, 40) if k != 10]  # 10: answered not tracked
+
+
+def test_a_camera_at_the_streams_pace_does_not_end_the_others_catching_up():
+    """The left camera tracks each pair as it arrives (it has nothing to catch up on), the
+    right one works off the 10 pairs of the stereo match slowly (0.15 s a pair, one every
+    0.2 s): the left camera, always one pair short of the arrivals, is not taken for one that
+    cannot catch up, and no pair of the start is lost."""
+    s, processed, asked, _ = simulate(80, 0.2, {"left": 0.05, "right": 0.15},
+                                      right_ready_at=2.0)
+    assert not s.dropped and not s.notes
+    assert [p.left_ns for p in processed] == [round(k * 0.2 * NS) for k in range(80)]

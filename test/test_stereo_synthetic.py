@@ -1,7 +1,7 @@
 """The stereo chain on rendered speckle images with the true calibration.
 
 Reference match (``match_stereo``), one tracker per camera, ``StereoReconstructor``, the rig
-monitor; the issue's done-when numbers: rigid out-of-plane translations of 0.1-1 mm at 0.5 m
+monitor; the project's accuracy targets: rigid out-of-plane translations of 0.1-1 mm at 0.5 m
 within 5 um RMS, in-plane within FOV/50,000 RMS, >= 95 % of the visible points valid; a
 camera turned by 0.05 deg flagged on every frame after the bump and none before; a lighting
 change not taken for a moved camera.
@@ -180,7 +180,7 @@ def test_reference_match_is_exact_and_nearly_complete(chain):
 
 
 def _check_accuracy(chain: Chain, res, truth) -> None:
-    """The issue's bounds where ZNCC > 0.9, and >= 95 % of the visible points valid."""
+    """The accuracy targets where ZNCC > 0.9, and >= 95 % of the visible points valid."""
     truth = np.broadcast_to(np.asarray(truth, dtype=np.float64), res.dxyz.shape)
     sel = res.valid & (res.zncc > 0.9)
     err = res.dxyz[sel] - truth[sel]
