@@ -284,10 +284,10 @@ def test_a_slow_first_track_from_the_seeds_does_not_end_catching_up():
 
 
 def test_giving_up_catching_up_is_said_with_what_it_cost():
-    s, processed, _, _ = simulate(60, 0.2, {"left": 0.05, "right": 0.23}, right_ready_at=2.0)
+    s, processed, _, _ = simulate(60, 0.2, {"left": 0.05, "right": 0.3}, right_ready_at=2.0)
     assert s.dropped["lag"] > 0 and len(s.notes) == 1
     assert f"{s.dropped['lag']} of them given up" in s.notes[0]
-    assert "the right camera had" in s.notes[0]
+    assert "pairs still to track" in s.notes[0]
 
 
 def _bursty(seed: int, usual: float, burst: float, every: int):
@@ -373,3 +373,14 @@ def test_a_camera_at_the_streams_pace_does_not_end_the_others_catching_up():
                                       right_ready_at=2.0)
     assert not s.dropped and not s.notes
     assert [p.left_ns for p in processed] == [round(k * 0.2 * NS) for k in range(80)]
+
+
+def test_a_moments_slowness_while_catching_up_loses_nothing():
+    """The right camera works off the backlog of the stereo match, but for its first 2.5 s it
+    is slower than the stream (0.22 s a pair against one every 0.2 s: the backlog grows by a
+    pair); after that it gains (0.1 s): catching up goes on and no pair of the start is lost."""
+    s, processed, _, _ = simulate(80, 0.2, {"left": 0.05,
+                                            "right": lambda at: 0.22 if at < 4.5 else 0.1},
+                                  right_ready_at=2.0)
+    assert not s.dropped and not s.notes
+    assert len(processed) == 80

@@ -12,12 +12,11 @@ Two regimes:
   up (the left grid, then the stereo match: seconds) wait, and each camera, once its trackers
   are ready, is asked for them oldest first, so the start of a test is not lost. It ends when
   the backlog is worked off, or as soon as it is clear that the graph cannot catch up: over
-  ``CATCH_UP_CHECK_S`` of stream with both cameras ready one of them did not gain on the
-  stream (its pairs still to track did not become fewer, and more than ``CAUGHT_UP`` are
-  left), or pairs fall out of ``max_lag_s``. The window starts again after each camera's
-  reference frame's track: that one includes the tracker's set-up (the seeds, the
-  reference's interpolation), which says nothing about the rate it tracks at. Giving up is
-  said in ``notes``.
+  ``CATCH_UP_CHECK_S`` of stream with both cameras ready the pairs still to track grew by
+  more than ``CATCH_UP_SLACK``, or pairs fall out of ``max_lag_s``. The window starts again
+  after each camera's reference frame's track: that one includes the tracker's set-up (the
+  seeds, the reference's interpolation), which says nothing about the rate it tracks at.
+  Giving up is said in ``notes``.
 - **Live**: a free camera is first asked for a pair the other camera has started, else for
   the oldest pair that may still wait, but never more than one pair ahead of the other
   camera. Both cameras thus track the same pairs, and latency stays bounded when the graph is
@@ -64,7 +63,8 @@ from stereo_dic.ros.sync import PairSynchronizer, Stamped
 SIDES = ("left", "right")
 NS_PER_S = 1_000_000_000
 CATCH_UP_CHECK_S = 2.0  # stream time over which catching up must gain on the arrivals
-CAUGHT_UP = 2  # pairs left to track by a camera that has caught up (in flight and next)
+CAUGHT_UP = 2  # pairs left to track when the graph has caught up (in flight and the next)
+CATCH_UP_SLACK = 2  # pairs the backlog may grow by in one window (a moment's slowness)
 TRACK_TIMES = 10  # request-to-track times kept per camera for the automatic limit
 AUTO_FACTOR = 5.0  # the automatic limit: this many times the slowest of them
 AUTO_FLOOR_S = 2.0  # ... and never less
@@ -368,29 +368,28 @@ class PairScheduler:
         self.backlog.append(_Entry(pair))
 
     def _check_catching_up(self, newest_ns: int) -> None:
-        """Every ``CATCH_UP_CHECK_S`` of stream with both cameras ready: each camera's pairs
-        still to track became fewer (or it has caught up: at most ``CAUGHT_UP`` left, the one
-        it works on and the next), or the graph cannot catch up. By what is left, not by
-        tracks counted against arrivals: a camera that keeps exact pace with the stream
-        always has tracked one pair fewer than arrived (the newest is still in flight)."""
+        """Every ``CATCH_UP_CHECK_S`` of stream with both cameras ready: the pairs still to
+        track (by either camera) are not more than ``CATCH_UP_SLACK`` more than at the start
+        of the window, or the graph cannot catch up. By the pairs left, not by each camera's
+        tracks against the arrivals: a camera that keeps exact pace with the stream has always
+        tracked one pair fewer than arrived (the newest is in flight), and on shared cores one
+        camera slows while the other works off the backlog. A graph that gains on the stream
+        too slowly to see in one window is bounded by ``max_lag_s``."""
         if newest_ns - self._window_start_ns < CATCH_UP_CHECK_S * NS_PER_S:
             return
-        now = self._to_track()
-        slow = [s for s in SIDES if self.ready[s] and now[s] > CAUGHT_UP and
-                now[s] >= self._window_to_track[s]]
-        if slow:
-            side = slow[0]
+        left = self._to_track()
+        if left > CAUGHT_UP and left > self._window_to_track + CATCH_UP_SLACK:
             self._give_up_catching_up(
-                f"the {side} camera had {now[side]} pairs to track, "
-                f"{self._window_to_track[side]} {CATCH_UP_CHECK_S:g} s of stream before")
+                f"{left} pairs still to track, {self._window_to_track} "
+                f"{CATCH_UP_CHECK_S:g} s of stream before")
         self._start_window(newest_ns)
 
     def _start_window(self, newest_ns: int) -> None:
         self._window_start_ns, self._window_to_track = newest_ns, self._to_track()
 
-    def _to_track(self) -> dict[str, int]:
-        """Each camera's pairs in the backlog that it has not tracked yet."""
-        return {s: sum(s not in e.done for e in self.backlog) for s in SIDES}
+    def _to_track(self) -> int:
+        """The pairs in the backlog some camera has not tracked yet."""
+        return sum(len(e.done) < len(SIDES) for e in self.backlog)
 
     def _give_up_catching_up(self, why: str) -> None:
         """The graph cannot catch up: live from now on, and the pairs only one camera started
