@@ -377,7 +377,7 @@ class PairScheduler:
         too slowly to see in one window is bounded by ``max_lag_s``."""
         if newest_ns - self._window_start_ns < CATCH_UP_CHECK_S * NS_PER_S:
             return
-        left = self._to_track()
+        left = self.pending
         if left > CAUGHT_UP and left > self._window_to_track + CATCH_UP_SLACK:
             self._give_up_catching_up(
                 f"{left} pairs still to track, {self._window_to_track} "
@@ -385,11 +385,8 @@ class PairScheduler:
         self._start_window(newest_ns)
 
     def _start_window(self, newest_ns: int) -> None:
-        self._window_start_ns, self._window_to_track = newest_ns, self._to_track()
-
-    def _to_track(self) -> int:
-        """The pairs in the backlog some camera has not tracked yet."""
-        return sum(len(e.done) < len(SIDES) for e in self.backlog)
+        # the pairs some camera has still to track: the backlog (a pair leaves it when done)
+        self._window_start_ns, self._window_to_track = newest_ns, self.pending
 
     def _give_up_catching_up(self, why: str) -> None:
         """The graph cannot catch up: live from now on, and the pairs only one camera started
@@ -410,4 +407,3 @@ class PairScheduler:
         for side in SIDES:
             if self.in_flight[side] is entry:
                 self.in_flight[side] = None
-

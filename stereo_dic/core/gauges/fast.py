@@ -240,6 +240,7 @@ class FastGauges:
         px = np.c_[want.points[:, 0] + track.u[rows], want.points[:, 1] + track.v[rows]]
         return np.where(valid[:, None], px, np.nan), valid
 
+
 def _merged(parts: list[set[int]]) -> list[set[int]]:
     """Node sets that share a node joined (two gauges' ends at one place track as one part)."""
     out: list[set[int]] = []
