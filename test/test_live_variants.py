@@ -162,7 +162,7 @@ def test_5_mpx_at_5_hz_degrades_by_dropping_whole_pairs(tmp_path, ros_env):
     pace = next(v for k, v in got.diagnostics.items() if k.endswith("/stereo_node/pace"))
     assert 0.03 <= float(pace["tracked_share"]) <= 1, pace  # a steady share, said
     # never stalled: pairs kept coming to the end of the stream
-    assert max(delivered) >= after[-1] - 10 * 1e9 / RATE_HZ, (delivered, log[-3000:])
+    assert max(delivered) >= after[-1] - 10 * 1e9 / RATE_HZ, (delivered, said, log[-3000:])
     stereo = next(v for k, v in got.diagnostics.items() if k.endswith("/stereo_node"))
     assert int(stereo["frames"]) + int(stereo["dropped_frames"]) >= len(after) - 2, stereo
     reference = motions[order[stamps.index(got.reference_ns)]]

@@ -18,9 +18,12 @@ NS = 1_000_000_000
 
 def simulate(frames: int, period: float, busy: dict[str, float], *, lose=(),
              right_ready_at: float = 0.0, timeout_s: float = 1.0, max_lag_s: float = 5.0,
-             slop_s: float = 0.0, jitter_s: float = 0.0):
+             slop_s: float = 0.0, jitter_s: float = 0.0, buffer_s: float | None = None):
     """Run the scheduler; returns (scheduler, processed pairs, requests per side, the largest
     backlog while live). ``lose``: (side, frame) whose request is never answered;
+    ``buffer_s``: the trackers keep the images of that long (their ``image_buffer_mb``), an
+    older one asked for is answered at once as not tracked (the stereo node counts the pair
+    ``not_tracked``);
     ``jitter_s``: a free-running right camera, its stamps up to that far from the left's
     (paired within ``slop_s``, as the stereo node's ``sync_slop`` does); ``busy[side]`` a
     time (s) or a function of the request's time; ``timeout_s`` 0: the measured limit."""
@@ -28,6 +31,7 @@ def simulate(frames: int, period: float, busy: dict[str, float], *, lose=(),
     processed: list[Pair] = []
     asked: dict[str, list[int]] = {side: [] for side in SIDES}
     answers: list[tuple[float, str, int]] = []  # (time, side, stamp)
+    untracked: set[tuple[str, int]] = set()
     arrivals = [k * period for k in range(frames)]
 
     def took(side: str, at: float) -> float:
@@ -52,14 +56,19 @@ def simulate(frames: int, period: float, busy: dict[str, float], *, lose=(),
             answers.append((t + took("right", t), "right", 0))
         for answer in sorted(a for a in answers if a[0] <= t):
             answers.remove(answer)
-            pair = s.track(answer[1], answer[2], t)
-            if pair is not None:
+            pair = s.track(answer[1], answer[2], None if answer[1:] in untracked else t)
+            if pair is not None and {("left", pair.left_ns), ("right", pair.right_ns)} & untracked:
+                s.dropped["not_tracked"] += 1  # as the stereo node counts it
+            elif pair is not None:
                 processed.append(pair)
         s.expire(t)
         for side, pair in s.requests(t):
             stamp = pair.stamp(side)
             asked[side].append(stamp)
-            if (side, round(stamp / NS / period)) not in lose:
+            if buffer_s is not None and t - stamp / NS > buffer_s:
+                untracked.add((side, stamp))  # no longer in the tracker's buffer
+                answers.append((t + 1e-6, side, stamp))
+            elif (side, round(stamp / NS / period)) not in lose:
                 answers.append((t + took(side, t), side, stamp))
         if not s.catching_up:
             worst_live = max(worst_live, s.pending)
@@ -384,3 +393,19 @@ def test_a_moments_slowness_while_catching_up_loses_nothing():
                                   right_ready_at=2.0)
     assert not s.dropped and not s.notes
     assert len(processed) == 80
+
+
+def test_a_graph_behind_its_trackers_buffers_goes_live():
+    """2448 x 2048 at 5 Hz: each camera needs 0.65 s a pair, and the stereo match keeps the
+    right one waiting 4 s. The backlog, worked off oldest first, then reaches past what the
+    trackers keep (2.5 s of images, less than ``max_lag_s``): its oldest pairs come back at
+    once as not tracked, so it stops growing although the graph never gains on the stream,
+    and no pair falls out of ``max_lag_s``. That is not catching up:
+    the graph goes live (the newest pairs tracked, latency about a pair) instead of
+    tracking pairs seconds old to the end of the stream."""
+    s, processed, _, worst = simulate(250, 0.2, {"left": 0.65, "right": 0.65},
+                                      right_ready_at=4.0, buffer_s=2.5, timeout_s=0)
+    assert not s.catching_up and len(s.notes) == 1 and "lost" in s.notes[0], s.notes
+    assert worst <= 4
+    assert processed[-1].left_ns >= round(245 * 0.2 * NS)  # within a track of the end
+    assert s.dropped["busy"] > 100

@@ -12,8 +12,9 @@ Two regimes:
   up (the left grid, then the stereo match: seconds) wait, and each camera, once its trackers
   are ready, is asked for them oldest first, so the start of a test is not lost. It ends when
   the backlog is worked off, or as soon as it is clear that the graph cannot catch up: over
-  ``CATCH_UP_CHECK_S`` of stream with both cameras ready the pairs still to track grew by
-  more than ``CATCH_UP_SLACK``, or pairs fall out of ``max_lag_s``. The window starts again
+  ``CATCH_UP_CHECK_S`` of stream with both cameras ready the pairs still to track, and those
+  lost on the way (not tracked: gone from a tracker's images), grew by more than
+  ``CATCH_UP_SLACK``, or pairs fall out of ``max_lag_s``. The window starts again
   after each camera's reference frame's track: that one includes the tracker's set-up (the
   seeds, the reference's interpolation), which says nothing about the rate it tracks at.
   Giving up is said in ``notes``.
@@ -374,19 +375,27 @@ class PairScheduler:
         tracks against the arrivals: a camera that keeps exact pace with the stream has always
         tracked one pair fewer than arrived (the newest is in flight), and on shared cores one
         camera slows while the other works off the backlog. A graph that gains on the stream
-        too slowly to see in one window is bounded by ``max_lag_s``."""
+        too slowly to see in one window is bounded by ``max_lag_s``. The pairs lost in the
+        window count as still to track: a backlog that reaches past the images the trackers
+        keep (``image_buffer_mb``) loses its oldest pairs (answered not tracked) and stops
+        growing, though the graph never gains on the stream."""
         if newest_ns - self._window_start_ns < CATCH_UP_CHECK_S * NS_PER_S:
             return
-        left = self.pending
-        if left > CAUGHT_UP and left > self._window_to_track + CATCH_UP_SLACK:
+        left, lost = self.pending, self._lost() - self._window_lost
+        if left > CAUGHT_UP and left + lost > self._window_to_track + CATCH_UP_SLACK:
             self._give_up_catching_up(
-                f"{left} pairs still to track, {self._window_to_track} "
-                f"{CATCH_UP_CHECK_S:g} s of stream before")
+                f"{left} pairs still to track and {lost} lost, {self._window_to_track} to "
+                f"track {CATCH_UP_CHECK_S:g} s of stream before")
         self._start_window(newest_ns)
 
     def _start_window(self, newest_ns: int) -> None:
         # the pairs some camera has still to track: the backlog (a pair leaves it when done)
         self._window_start_ns, self._window_to_track = newest_ns, self.pending
+        self._window_lost = self._lost()
+
+    def _lost(self) -> int:
+        """Pairs dropped so far, whatever the cause (``not_tracked`` included)."""
+        return sum(self.dropped.values())
 
     def _give_up_catching_up(self, why: str) -> None:
         """The graph cannot catch up: live from now on, and the pairs only one camera started
