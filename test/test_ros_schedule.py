@@ -318,6 +318,23 @@ def test_a_graph_that_keeps_up_on_average_works_off_a_moments_slowness():
     assert worst <= 3 + LIVE_WAIT_S / 0.2
 
 
+def test_seconds_of_slower_tracks_made_good_after_lose_nothing():
+    """Pairs every 0.2 s; both cameras usually take 0.17 s a pair, but for 3 s of every 10
+    (another job on the same cores) 0.24 s: on average they keep up, and the pairs that wait
+    meanwhile are worked off. Judged by the median of the last 10 tracks alone, each slow
+    spell looked like an overload and cost 8-13 of these 300 pairs."""
+    import math
+    import random
+
+    def spells(seed: int, usual: float):
+        rng = random.Random(seed)
+        return lambda at: (0.24 if 5 <= at % 10 < 8 else usual) * math.exp(rng.gauss(0, 0.1))
+    s, processed, _, worst = simulate(300, 0.2, {"left": spells(1, 0.17),
+                                                 "right": spells(2, 0.16)}, timeout_s=0)
+    assert len(processed) == 300 and not s.dropped
+    assert worst <= 3 + LIVE_WAIT_S / 0.2
+
+
 def test_a_graph_too_slow_on_average_keeps_only_the_newest_pair_waiting():
     s, processed, _, worst = simulate(300, 0.2, {"left": 0.24, "right": 0.22}, timeout_s=0)
     assert s.dropped["busy"] > 30 and worst <= 3  # latency stays at about one pair

@@ -21,8 +21,9 @@ Two regimes:
 - **Live**: a free camera is first asked for a pair the other camera has started, else for
   the oldest pair that may still wait, but never more than one pair ahead of the other
   camera. Both cameras thus track the same pairs, and latency stays bounded when the graph is
-  too slow. While the graph keeps up on average (each camera's median track time below the
-  mean interval between the last pairs, by the wall clock), the pairs nobody has started
+  too slow. While the graph keeps up on average (each camera's median track time, or its
+  mean over the last ``KEEP_UP_TRACKS``, below the mean interval between the last pairs, by
+  the wall clock), the pairs nobody has started
   may wait up to ``LIVE_WAIT_S`` of stream: a moment's slowness (another node's burst of
   work on the same cores), or the images a restarted tracker announces at once when the
   stereo node has found it, are worked off instead of costing pairs. Otherwise only the
@@ -57,7 +58,7 @@ from __future__ import annotations
 
 from collections import Counter, OrderedDict, deque
 from dataclasses import dataclass, field
-from statistics import median
+from statistics import fmean, median
 
 from stereo_dic.ros.sync import PairSynchronizer, Stamped
 
@@ -74,6 +75,8 @@ AUTO_STREAM_FACTOR = 4.0  # by the stream's stamps, the automatic limit is this 
 ASKED_KEPT = 8  # recent requests per camera whose late answers are still timed
 LIVE_WAIT_S = 2.0  # live, how long (of stream) a pair nobody started may wait while the graph
 # keeps up on average
+KEEP_UP_TRACKS = 50  # track times per camera whose mean also says whether the graph keeps up
+# (10 s at 5 Hz: a few seconds of slower tracks, made good by faster ones, do not flip it)
 ARRIVALS_KEPT = 21  # wall-clock arrival times of the last pairs: their mean interval (a burst
 # of pairs, e.g. a restarted tracker's first announcements, does not change it)
 
@@ -115,6 +118,8 @@ class PairScheduler:
         self.processed = 0
         self.track_times: dict[str, deque[float]] = {s: deque(maxlen=TRACK_TIMES)
                                                      for s in SIDES}
+        self._keep_up_times: dict[str, deque[float]] = {s: deque(maxlen=KEEP_UP_TRACKS)
+                                                        for s in SIDES}
         self._asked: dict[str, OrderedDict[int, float]] = {s: OrderedDict() for s in SIDES}
         self._arrivals: deque[float] = deque(maxlen=ARRIVALS_KEPT)  # of pairs, wall clock
         self._now: float | None = None  # of the image being added
@@ -204,6 +209,7 @@ class PairScheduler:
         asked = self._asked[side].pop(stamp_ns, None)
         if now is not None and asked is not None:
             self.track_times[side].append(now - asked)
+            self._keep_up_times[side].append(now - asked)
         entry = self.in_flight[side]
         if entry is None or entry.pair.stamp(side) != stamp_ns:
             return None  # not asked for, or given up (a late answer)
@@ -270,14 +276,18 @@ class PairScheduler:
         return [e for e in waiting if e.pair.left_ns < oldest_ns]
 
     def _keeping_up(self) -> bool:
-        """Every camera's median track time is below the mean interval between the last
-        pairs' arrivals (wall clock)."""
+        """Every camera tracks faster than the pairs arrive (the mean interval between the
+        last pairs' arrivals, wall clock): by the median of its last ``TRACK_TIMES`` tracks
+        (a rare slow track, another node's burst of work, does not count) or by the mean of
+        its last ``KEEP_UP_TRACKS`` (a few seconds of slower tracks, made good by faster ones
+        around them, do not count either)."""
         times = self._arrivals
         if len(times) < 4:
             return False
         period = (times[-1] - times[0]) / (len(times) - 1)
-        return all(len(self.track_times[s]) >= 3 and median(self.track_times[s]) < period
-                   for s in SIDES)
+        return all(len(self.track_times[s]) >= 3 and (
+            median(self.track_times[s]) < period or fmean(self._keep_up_times[s]) < period)
+            for s in SIDES)
 
     def _behind(self) -> bool:
         """Some ready camera is still working on a request: pairs that nobody started are
