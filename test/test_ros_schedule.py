@@ -11,19 +11,22 @@ from __future__ import annotations
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stereo_dic.ros.schedule import LIVE_WAIT_S, SIDES, Pair, PairScheduler
+from stereo_dic.ros.schedule import LIVE_WAIT_S, SIDES, PaceWindow, Pair, PairScheduler
 
 NS = 1_000_000_000
 
 
 def simulate(frames: int, period: float, busy: dict[str, float], *, lose=(),
              right_ready_at: float = 0.0, timeout_s: float = 1.0, max_lag_s: float = 5.0,
-             slop_s: float = 0.0, jitter_s: float = 0.0, buffer_s: float | None = None):
+             slop_s: float = 0.0, jitter_s: float = 0.0, buffer_s: float | None = None,
+             down: tuple[str, float, float] | None = None):
     """Run the scheduler; returns (scheduler, processed pairs, requests per side, the largest
     backlog while live). ``lose``: (side, frame) whose request is never answered;
     ``buffer_s``: the trackers keep the images of that long (their ``image_buffer_mb``), an
     older one asked for is answered at once as not tracked (the stereo node counts the pair
-    ``not_tracked``);
+    ``not_tracked``); ``down``: (side, from, to) that camera's tracker is dead (its requests
+    lost) and at ``to`` restarted: it takes up the reference, and the stereo node asks it
+    again for the pair in flight (``rejoined``);
     ``jitter_s``: a free-running right camera, its stamps up to that far from the left's
     (paired within ``slop_s``, as the stereo node's ``sync_slop`` does); ``busy[side]`` a
     time (s) or a function of the request's time; ``timeout_s`` 0: the measured limit."""
@@ -38,6 +41,7 @@ def simulate(frames: int, period: float, busy: dict[str, float], *, lose=(),
         b = busy[side]
         return b(at) if callable(b) else b
     ready_right = right_ready_at <= 0
+    back = None if down is None else down[2]
     worst_live = 0
     t = 0.0
     while True:
@@ -54,6 +58,11 @@ def simulate(frames: int, period: float, busy: dict[str, float], *, lose=(),
             ready_right = True
             s.set_ready("right", t)
             answers.append((t + took("right", t), "right", 0))
+        if back is not None and t >= back:
+            back = None
+            pair = s.rejoined(down[0], t)
+            if pair is not None:
+                answers.append((t + took(down[0], t), down[0], pair.stamp(down[0])))
         for answer in sorted(a for a in answers if a[0] <= t):
             answers.remove(answer)
             pair = s.track(answer[1], answer[2], None if answer[1:] in untracked else t)
@@ -68,6 +77,8 @@ def simulate(frames: int, period: float, busy: dict[str, float], *, lose=(),
             if buffer_s is not None and t - stamp / NS > buffer_s:
                 untracked.add((side, stamp))  # no longer in the tracker's buffer
                 answers.append((t + 1e-6, side, stamp))
+            elif down is not None and side == down[0] and down[1] <= t < down[2]:
+                pass  # the tracker is dead: never answered
             elif (side, round(stamp / NS / period)) not in lose:
                 answers.append((t + took(side, t), side, stamp))
         if not s.catching_up:
@@ -79,6 +90,8 @@ def simulate(frames: int, period: float, busy: dict[str, float], *, lose=(),
                    if x in e.asked and x not in e.done and s.ready[x])]
         if not ready_right:
             times.append(right_ready_at)
+        if back is not None:
+            times.append(back)
         times = [x for x in times if x > t]
         if not times:
             return s, processed, asked, worst_live
@@ -426,3 +439,33 @@ def test_a_graph_behind_its_trackers_buffers_goes_live():
     assert worst <= 4
     assert processed[-1].left_ns >= round(245 * 0.2 * NS)  # within a track of the end
     assert s.dropped["busy"] > 100
+
+
+def test_the_share_tracked_counts_pairs_published_not_pairs_answered_not_tracked():
+    """At 5 Mpx the trackers answer some requests "not tracked" at once (the image left their
+    buffers): those pairs complete in the scheduler but are not published, so they count as
+    dropped in the share the graph reports, not as tracked."""
+    s, processed, _, _ = simulate(250, 0.2, {"left": 0.65, "right": 0.65},
+                                  right_ready_at=4.0, buffer_s=2.5, timeout_s=0)
+    pace = PaceWindow(10.0, 0.0)
+    assert pace.update(s, 5.0, tracking=True) is None and pace.share is None  # window open
+    said = pace.update(s, 10.0, tracking=True)
+    arrived = len(processed) + sum(s.dropped.values())
+    assert pace.share == (len(processed), arrived) and PaceWindow.tracked(s) == len(processed)
+    assert f"tracked {len(processed)} of {arrived} pairs" in said
+    assert f"busy {s.dropped['busy']}" in said and f"not_tracked {s.dropped['not_tracked']}" in said
+    assert pace.update(s, 25.0, tracking=True) is None  # nothing new: the last share is kept
+    assert pace.share == (len(processed), arrived)
+
+
+def test_a_tracker_restarted_while_catching_up_catches_up_after():
+    """The right tracker dies while it works off the pairs of the stereo match and is back
+    3 s later: while it is down its pairs wait and its requests are lost (no rate to judge),
+    so catching up is not given up for it; once back it tracks faster than the pairs arrive
+    and works the backlog off. Only the pair given up while it was down is lost (judged on
+    the window it was down in, catching up was given up: 16 pairs of the start lost)."""
+    s, processed, _, _ = simulate(100, 0.2, {"left": 0.05, "right": 0.05}, right_ready_at=2.0,
+                                  timeout_s=2.0, down=("right", 2.1, 5.1))
+    assert not s.notes, s.notes
+    assert sum(s.dropped.values()) <= 2 and s.dropped["lag"] == 0, s.dropped
+    assert len(processed) >= 98

@@ -84,7 +84,7 @@ from stereo_dic.ros.image import (
 from stereo_dic.ros.reference_id import ERROR as REFERENCE_ERROR
 from stereo_dic.ros.reference_id import OK as REFERENCE_OK
 from stereo_dic.ros.reference_id import ReferenceLedger, reference_id
-from stereo_dic.ros.schedule import SIDES, Pair, PairScheduler
+from stereo_dic.ros.schedule import SIDES, PaceWindow, Pair, PairScheduler
 from stereo_dic.ros.stamps import REASONS, StampGuard, StampMap
 from stereo_dic.ros.sync import AUTO_SLOP, STALE_TIMEOUT_S, SYNC_SLOP_TEXT, StaleWatch
 from stereo_dic.ros.transform import transform_stamped
@@ -375,8 +375,7 @@ class StereoNode(DicNode):
         self._subscribers: dict[str, int | None] = dict.fromkeys(SIDES)
         self._last_progress = time.monotonic()
         self._missing_since, self._missing_reported = time.monotonic(), False
-        self._throughput_window = (time.monotonic(), 0, 0, 0)
-        self._share: tuple[int, int] | None = None  # pairs (tracked, arrived) in the last window
+        self._pace = PaceWindow(THROUGHPUT_WINDOW_S, time.monotonic())
         self.last_pair_report: dict | None = None
         self._watch = StaleWatch(SIDES, timeout_s=STALE_TIMEOUT_S)
         # Live, both cameras may stop at once: then no stamp lags another, so the health timer
@@ -830,8 +829,8 @@ class StereoNode(DicNode):
         dropped whole), and each camera's measured track time and time limit."""
         values: dict = {"window_s": THROUGHPUT_WINDOW_S}
         message = "no pairs tracked yet"
-        if self._share is not None:
-            done, arrived = self._share
+        if self._pace.share is not None:
+            done, arrived = self._pace.share
             share = done / arrived
             values |= {"tracked_share": share, "pairs_tracked": done, "pairs_arrived": arrived}
             message = (f"{100 * share:.0f} % of the pairs tracked in the last "
@@ -938,23 +937,11 @@ class StereoNode(DicNode):
         self._advance()
 
     def _report_throughput(self, now: float) -> None:
-        """Once per ``THROUGHPUT_WINDOW_S``: if the graph dropped pairs because it was busy,
-        say how much of the stream it tracks and what helps."""
-        window = self._throughput_window
-        if now - window[0] < THROUGHPUT_WINDOW_S:
-            return
-        done, dropped = self.schedule.processed, sum(self.schedule.dropped.values())
-        done_in, dropped_in = done - window[1], dropped - window[2]
-        busy_in = self.schedule.dropped["busy"] - window[3]
-        self._throughput_window = (now, done, dropped, self.schedule.dropped["busy"])
-        if self.phase == "tracking" and done_in + dropped_in:  # (a stream that stopped: kept)
-            self._share = (done_in, done_in + dropped_in)
-        if self.phase == "tracking" and busy_in > 0:
-            share = done_in / max(done_in + busy_in, 1)
-            self.notice(f"the graph tracked {done_in} of {done_in + busy_in} pairs in the last "
-                        f"{THROUGHPUT_WINDOW_S:g} s ({100 * share:.0f} %), the others were "
-                        "dropped whole; a coarser grid (tracker.step), fewer points (roi) or "
-                        "a lower camera rate lets it keep up")
+        """Once per ``THROUGHPUT_WINDOW_S``: the share of the stream tracked; if the graph
+        dropped pairs because it was busy, say so and what helps."""
+        said = self._pace.update(self.schedule, now, tracking=self.phase == "tracking")
+        if said:
+            self.notice(said)
 
     def _new_reference(self, why: str, *, operator: bool = False) -> None:
         if self.reference is not None:

@@ -67,6 +67,7 @@ NS_PER_S = 1_000_000_000
 CATCH_UP_CHECK_S = 2.0  # stream time over which catching up must gain on the arrivals
 CAUGHT_UP = 2  # pairs left to track when the graph has caught up (in flight and the next)
 CATCH_UP_SLACK = 2  # pairs the backlog may grow by in one window (a moment's slowness)
+STALLED_FACTOR = 3.0  # catching up: a request waiting this many track times is a tracker down
 TRACK_TIMES = 10  # request-to-track times kept per camera for the automatic limit
 AUTO_FACTOR = 5.0  # the automatic limit: this many times the slowest of them
 AUTO_FLOOR_S = 2.0  # ... and never less
@@ -192,6 +193,8 @@ class PairScheduler:
         """``side``'s trackers took up the reference again while tracking (one restarted): a
         request sent while it started may never have reached it, so the pair in flight is
         asked for again now rather than after ``timeout_s``; None when nothing is in flight."""
+        if self.active and self.catching_up:
+            self._start_window(self._newest_ns)  # its time down says nothing of its rate
         entry = self.in_flight[side]
         if not self.active or entry is None or entry is self._reference or side in entry.done:
             return None
@@ -388,15 +391,29 @@ class PairScheduler:
         too slowly to see in one window is bounded by ``max_lag_s``. The pairs lost in the
         window count as still to track: a backlog that reaches past the images the trackers
         keep (``image_buffer_mb``) loses its oldest pairs (answered not tracked) and stops
-        growing, though the graph never gains on the stream."""
+        growing, though the graph never gains on the stream. Not judged while a camera's
+        request has waited for more than ``STALLED_FACTOR`` times its median track time (its
+        tracker is down or restarting: no rate to judge); a window starts again when a
+        restarted tracker takes up the reference (``rejoined``)."""
         if newest_ns - self._window_start_ns < CATCH_UP_CHECK_S * NS_PER_S:
             return
+        if any(self._stalled(s) for s in SIDES):
+            self._start_window(newest_ns)  # a camera stopped answering: down or restarting,
+            return  # not slow (a graph that stays so is bounded by max_lag_s)
         left, lost = self.pending, self._lost() - self._window_lost
         if left > CAUGHT_UP and left + lost > self._window_to_track + CATCH_UP_SLACK:
             self._give_up_catching_up(
                 f"{left} pairs still to track and {lost} lost, {self._window_to_track} to "
                 f"track {CATCH_UP_CHECK_S:g} s of stream before")
         self._start_window(newest_ns)
+
+    def _stalled(self, side: str) -> bool:
+        """``side``'s request in flight has waited for more than ``STALLED_FACTOR`` times the
+        camera's median track time (wall clock; never offline)."""
+        entry, times = self.in_flight[side], self.track_times[side]
+        if self._now is None or entry is None or side not in entry.asked or not times:
+            return False
+        return self._now - entry.asked[side] > STALLED_FACTOR * median(times)
 
     def _start_window(self, newest_ns: int) -> None:
         # the pairs some camera has still to track: the backlog (a pair leaves it when done)
@@ -426,3 +443,43 @@ class PairScheduler:
         for side in SIDES:
             if self.in_flight[side] is entry:
                 self.in_flight[side] = None
+
+
+class PaceWindow:
+    """The share of the stream the graph tracks, over windows of ``window_s`` (wall clock):
+    the pairs published against all that arrived (published, or dropped whole for any cause).
+    A pair whose tracks came back "not tracked" completed in the scheduler but was not
+    published: it counts as dropped (``not_tracked``), never as tracked."""
+
+    def __init__(self, window_s: float, now: float) -> None:
+        self.window_s = window_s
+        self.share: tuple[int, int] | None = None  # (tracked, arrived) in the last window
+        self._start = (now, 0, 0, Counter())
+
+    @staticmethod
+    def tracked(schedule: PairScheduler) -> int:
+        """Pairs published so far (completed, less those answered "not tracked")."""
+        return schedule.processed - schedule.dropped["not_tracked"]
+
+    def update(self, schedule: PairScheduler, now: float, *, tracking: bool) -> str | None:
+        """Close the window when ``window_s`` passed; what to say when pairs were dropped as
+        ``busy`` in it (the graph cannot keep up), else None."""
+        t0, tracked0, dropped0, causes0 = self._start
+        if now - t0 < self.window_s:
+            return None
+        tracked, causes = self.tracked(schedule), Counter(schedule.dropped)
+        dropped = sum(causes.values())
+        tracked_in, dropped_in = tracked - tracked0, dropped - dropped0
+        self._start = (now, tracked, dropped, causes)
+        if not tracking or not tracked_in + dropped_in:
+            return None  # (a stream that stopped: the last share is kept)
+        self.share = (tracked_in, tracked_in + dropped_in)
+        by_cause = {k: n for k, n in (causes - causes0).items() if n}
+        if not by_cause.get("busy"):
+            return None
+        causes_said = ", ".join(f"{k} {n}" for k, n in sorted(by_cause.items()))
+        arrived = tracked_in + dropped_in
+        return (f"the graph tracked {tracked_in} of {arrived} pairs in the last "
+                f"{self.window_s:g} s ({100 * tracked_in / arrived:.0f} %), the others were "
+                f"dropped whole ({causes_said}); a coarser grid (tracker.step), fewer points "
+                "(roi) or a lower camera rate lets it keep up")
