@@ -459,6 +459,9 @@ def test_a_large_image_is_searched_downscaled(monkeypatch):
     np.testing.assert_allclose(small.corners, full.corners, atol=0.02)
 
 
+PAIRS_TO_STOP = 400
+
+
 def test_a_run_stopped_with_ctrl_c_is_not_exported_as_complete(tmp_path, capfd):
     import signal
     import sqlite3
@@ -466,8 +469,10 @@ def test_a_run_stopped_with_ctrl_c_is_not_exported_as_complete(tmp_path, capfd):
     import sys
     import time
     bag, out = tmp_path / "long", tmp_path / "run"
-    make_stereo_bag(bag, [PlateMotion((1e-5 * k, 0, 0), 0.0) for k in range(30)], width=128,
-                    height=96)
+    # long enough that the run cannot end between two of the results' commits (0.5 s apart):
+    # 30 such pairs were all processed before the first came out, and nothing was stopped
+    make_stereo_bag(bag, [PlateMotion((1e-6 * k, 0, 0), 0.0) for k in range(PAIRS_TO_STOP)],
+                    width=128, height=96)
 
     def messages_written() -> int:
         db3 = next((out / "results").glob("*.db3"), None) if (out / "results").is_dir() else None
@@ -483,9 +488,10 @@ def test_a_run_stopped_with_ctrl_c_is_not_exported_as_complete(tmp_path, capfd):
     deadline = time.monotonic() + 120
     while proc.poll() is None and messages_written() < 20 and time.monotonic() < deadline:
         time.sleep(0.02)
+    assert proc.poll() is None, "the run ended before it could be stopped"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err[-2000:]
     assert "Traceback" not in err and not (out / "summary.json").exists()
     line = one_error_line(run_cli(capfd, "export", out), "export")
-    assert "INCOMPLETE run" in line and "of 30 pairs" in line
+    assert "INCOMPLETE run" in line and f"of {PAIRS_TO_STOP} pairs" in line
