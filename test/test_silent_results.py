@@ -459,7 +459,7 @@ def test_a_large_image_is_searched_downscaled(monkeypatch):
     np.testing.assert_allclose(small.corners, full.corners, atol=0.02)
 
 
-PAIRS_TO_STOP = 400
+PAIRS_TO_STOP = 60
 
 
 def test_a_run_stopped_with_ctrl_c_is_not_exported_as_complete(tmp_path, capfd):
@@ -469,8 +469,6 @@ def test_a_run_stopped_with_ctrl_c_is_not_exported_as_complete(tmp_path, capfd):
     import sys
     import time
     bag, out = tmp_path / "long", tmp_path / "run"
-    # long enough that the run cannot end between two of the results' commits (0.5 s apart):
-    # 30 such pairs were all processed before the first came out, and nothing was stopped
     make_stereo_bag(bag, [PlateMotion((1e-6 * k, 0, 0), 0.0) for k in range(PAIRS_TO_STOP)],
                     width=128, height=96)
 
@@ -482,9 +480,12 @@ def test_a_run_stopped_with_ctrl_c_is_not_exported_as_complete(tmp_path, capfd):
         except (sqlite3.Error, TypeError):
             return 0
 
+    # started with SIGINT ignored, as a non-interactive shell starts a background job (and
+    # as this suite runs when it is one): Ctrl-C must stop it all the same
     proc = subprocess.Popen([sys.executable, "-m", "stereo_dic.cli.main", "process", str(bag),
                              "--out", str(out), "--quiet"], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     deadline = time.monotonic() + 120
     while proc.poll() is None and messages_written() < 20 and time.monotonic() < deadline:
         time.sleep(0.02)

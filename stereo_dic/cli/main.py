@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 
 from stereo_dic import __version__
 from stereo_dic.errors import StereoDicError
@@ -48,8 +50,18 @@ def build_parser(with_commands: list[str] | None = None) -> argparse.ArgumentPar
     return parser
 
 
+def _interruptible() -> None:
+    """Ctrl-C (SIGINT) stops a command even when it was started with SIGINT ignored, as a
+    non-interactive shell starts its background jobs: Python leaves an ignored SIGINT
+    ignored, and `process` would then run to the end and exit 0 (the node processes do the
+    same in nodes/stopping.py)."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    _interruptible()
     # Only the named command's module is imported; its parser is the one that matters.
     chosen = [a for a in argv if a in COMMANDS][:1]
     parser = build_parser(chosen if chosen else [])

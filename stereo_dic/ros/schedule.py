@@ -16,8 +16,10 @@ Two regimes:
   lost on the way (not tracked: gone from a tracker's images), grew by more than
   ``CATCH_UP_SLACK``, or pairs fall out of ``max_lag_s``. The window starts again
   after each camera's reference frame's track: that one includes the tracker's set-up (the
-  seeds, the reference's interpolation), which says nothing about the rate it tracks at.
-  Giving up is said in ``notes``.
+  seeds, the reference's interpolation), which says nothing about the rate it tracks at;
+  and when a restarted tracker rejoins. No window is judged while a camera's request waits
+  for more than ``STALLED_FACTOR`` of its track times (a tracker down has no rate). Giving up
+  is said in ``notes``.
 - **Live**: a free camera is first asked for a pair the other camera has started, else for
   the oldest pair that may still wait, but never more than one pair ahead of the other
   camera. Both cameras thus track the same pairs, and latency stays bounded when the graph is
