@@ -836,7 +836,7 @@ class StereoNode(DicNode):
             message = (f"{100 * share:.0f} % of the pairs tracked in the last "
                        f"{THROUGHPUT_WINDOW_S:g} s ({done} of {arrived})")
         for side in SIDES:
-            times = sorted(self.schedule.track_times[side])
+            times = sorted(self.schedule.track_times(side))
             if times:
                 values[f"{side}_track_ms"] = 1e3 * times[len(times) // 2]
             values[f"{side}_track_limit_s"] = self.schedule.limit(side)

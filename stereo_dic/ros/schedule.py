@@ -70,7 +70,7 @@ CATCH_UP_CHECK_S = 2.0  # stream time over which catching up must gain on the ar
 CAUGHT_UP = 2  # pairs left to track when the graph has caught up (in flight and the next)
 CATCH_UP_SLACK = 2  # pairs the backlog may grow by in one window (a moment's slowness)
 STALLED_FACTOR = 3.0  # catching up: a request waiting this many track times is a tracker down
-TRACK_TIMES = 10  # request-to-track times kept per camera for the automatic limit
+TRACK_TIMES = 10  # the last request-to-track times the automatic limit and the median use
 AUTO_FACTOR = 5.0  # the automatic limit: this many times the slowest of them
 AUTO_FLOOR_S = 2.0  # ... and never less
 AUTO_STREAM_FACTOR = 4.0  # by the stream's stamps, the automatic limit is this much longer
@@ -119,10 +119,8 @@ class PairScheduler:
         self.dropped: Counter[str] = Counter()
         self.notes: list[str] = []  # what the scheduler decided by itself, for the node to say
         self.processed = 0
-        self.track_times: dict[str, deque[float]] = {s: deque(maxlen=TRACK_TIMES)
-                                                     for s in SIDES}
-        self._keep_up_times: dict[str, deque[float]] = {s: deque(maxlen=KEEP_UP_TRACKS)
-                                                        for s in SIDES}
+        # request-to-track times per camera, newest last
+        self._times: dict[str, deque[float]] = {s: deque(maxlen=KEEP_UP_TRACKS) for s in SIDES}
         self._asked: dict[str, OrderedDict[int, float]] = {s: OrderedDict() for s in SIDES}
         self._arrivals: deque[float] = deque(maxlen=ARRIVALS_KEPT)  # of pairs, wall clock
         self._now: float | None = None  # of the image being added
@@ -213,8 +211,7 @@ class PairScheduler:
         came too late); the pair when both are."""
         asked = self._asked[side].pop(stamp_ns, None)
         if now is not None and asked is not None:
-            self.track_times[side].append(now - asked)
-            self._keep_up_times[side].append(now - asked)
+            self._times[side].append(now - asked)
         entry = self.in_flight[side]
         if entry is None or entry.pair.stamp(side) != stamp_ns:
             return None  # not asked for, or given up (a late answer)
@@ -290,8 +287,8 @@ class PairScheduler:
         if len(times) < 4:
             return False
         period = (times[-1] - times[0]) / (len(times) - 1)
-        return all(len(self.track_times[s]) >= 3 and (
-            median(self.track_times[s]) < period or fmean(self._keep_up_times[s]) < period)
+        return all(len(self._times[s]) >= 3 and (
+            median(self.track_times(s)) < period or fmean(self._times[s]) < period)
             for s in SIDES)
 
     def _behind(self) -> bool:
@@ -322,7 +319,7 @@ class PairScheduler:
         """How long a requested track of ``side`` may take (s): ``timeout_s``, or measured."""
         if self.timeout_s > 0:
             return self.timeout_s
-        times = self.track_times[side]
+        times = self.track_times(side)
         if len(times) < 3:
             return self.reference_timeout_s  # not measured yet: the first tracks after start
         # the slowest, not a percentile: one slow track (a busier machine) is enough to
@@ -333,6 +330,10 @@ class PairScheduler:
         factor = AUTO_STREAM_FACTOR if self.timeout_s <= 0 and entry is not self._reference \
             else 1.0
         return self._timeout_of(entry, side) * factor * NS_PER_S
+
+    def track_times(self, side: str) -> list[float]:
+        """``side``'s last ``TRACK_TIMES`` request-to-track times (s), oldest first."""
+        return list(self._times[side])[-TRACK_TIMES:]
 
     @property
     def pending(self) -> int:
@@ -412,7 +413,7 @@ class PairScheduler:
     def _stalled(self, side: str) -> bool:
         """``side``'s request in flight has waited for more than ``STALLED_FACTOR`` times the
         camera's median track time (wall clock; never offline)."""
-        entry, times = self.in_flight[side], self.track_times[side]
+        entry, times = self.in_flight[side], self.track_times(side)
         if self._now is None or entry is None or side not in entry.asked or not times:
             return False
         return self._now - entry.asked[side] > STALLED_FACTOR * median(times)
@@ -456,7 +457,7 @@ class PaceWindow:
     def __init__(self, window_s: float, now: float) -> None:
         self.window_s = window_s
         self.share: tuple[int, int] | None = None  # (tracked, arrived) in the last window
-        self._start = (now, 0, 0, Counter())
+        self._start: tuple[float, int, Counter[str]] = (now, 0, Counter())
 
     @staticmethod
     def tracked(schedule: PairScheduler) -> int:
@@ -466,21 +467,19 @@ class PaceWindow:
     def update(self, schedule: PairScheduler, now: float, *, tracking: bool) -> str | None:
         """Close the window when ``window_s`` passed; what to say when pairs were dropped as
         ``busy`` in it (the graph cannot keep up), else None."""
-        t0, tracked0, dropped0, causes0 = self._start
+        t0, tracked0, causes0 = self._start
         if now - t0 < self.window_s:
             return None
         tracked, causes = self.tracked(schedule), Counter(schedule.dropped)
-        dropped = sum(causes.values())
-        tracked_in, dropped_in = tracked - tracked0, dropped - dropped0
-        self._start = (now, tracked, dropped, causes)
-        if not tracking or not tracked_in + dropped_in:
+        self._start = (now, tracked, causes)
+        tracked_in, by_cause = tracked - tracked0, causes - causes0  # counts only grow
+        arrived = tracked_in + sum(by_cause.values())
+        if not tracking or not arrived:
             return None  # (a stream that stopped: the last share is kept)
-        self.share = (tracked_in, tracked_in + dropped_in)
-        by_cause = {k: n for k, n in (causes - causes0).items() if n}
-        if not by_cause.get("busy"):
+        self.share = (tracked_in, arrived)
+        if not by_cause["busy"]:
             return None
         causes_said = ", ".join(f"{k} {n}" for k, n in sorted(by_cause.items()))
-        arrived = tracked_in + dropped_in
         return (f"the graph tracked {tracked_in} of {arrived} pairs in the last "
                 f"{self.window_s:g} s ({100 * tracked_in / arrived:.0f} %), the others were "
                 f"dropped whole ({causes_said}); a coarser grid (tracker.step), fewer points "
