@@ -39,6 +39,7 @@ class Received:
     reference_ns: int | None = None
     diagnostics: dict[str, dict[str, str]] = field(default_factory=dict)  # node -> values
     pair_warnings: dict[int, str] = field(default_factory=dict)  # stamp -> its /pair warnings
+    last_result_at: float = 0.0  # monotonic arrival of the latest cloud or pair status
 
 
 def warm_kernel_cache() -> None:
@@ -73,7 +74,7 @@ class Watcher:
         def on_points(msg) -> None:
             stamp = stamp_to_ns(msg.header.stamp)
             self.got.points[stamp] = msg
-            self.got.points_at[stamp] = time.monotonic()
+            self.got.points_at[stamp] = self.got.last_result_at = time.monotonic()
 
         def on_image(msg) -> None:
             self.got.image_at.setdefault(stamp_to_ns(msg.header.stamp), time.monotonic())
@@ -89,6 +90,7 @@ class Watcher:
                     values = {kv.key: kv.value for kv in status.values}
                     if status.name.endswith("/pair") and "stamp" in values:
                         self.got.pair_warnings[int(values["stamp"])] = values.get("warnings", "")
+                        self.got.last_result_at = time.monotonic()
                     old = self.got.diagnostics.get(status.name, {})
                     if int(values.get("frames", 0)) >= int(old.get("frames", 0)):
                         self.got.diagnostics[status.name] = values
@@ -160,12 +162,21 @@ class LiveRun:
         self.player = subprocess.Popen(self.play_cmd, env=self.env, stdout=self._log,
                                        stderr=subprocess.STDOUT)
 
-    def wait_played(self, timeout: float, settle_s: float = 3.0) -> int:
-        """Spin until the player is done and the graph had ``settle_s`` to finish."""
+    def wait_played(self, timeout: float, settle_s: float = 3.0,
+                    max_settle_s: float = 60.0) -> int:
+        """Spin until the player is done and then until no result came for ``settle_s``
+        (at most ``max_settle_s``): a loaded graph may still be working through the pairs it
+        buffered, and a result lost on the way is re-sent after a writer's heartbeat."""
         deadline = time.monotonic() + timeout
         while self.player.poll() is None and time.monotonic() < deadline:
             self.watcher.spin(0.2)
-        self.watcher.spin(settle_s)
+        played = time.monotonic()
+        got = self.watcher.got
+
+        def quiet() -> bool:
+            return time.monotonic() - max(played, got.last_result_at) >= settle_s
+
+        self.watcher.spin(max_settle_s, until=quiet)
         return self.player.poll()
 
     def stop_graph(self) -> int | None:

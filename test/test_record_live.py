@@ -29,6 +29,7 @@ from stereo_dic.synthetic.plate_stream import ping_pong, rigid_motions, write_pl
 pytestmark = pytest.mark.ros
 PAIRS = 40
 RATE_HZ = 5.0
+OVERLOAD_PAIRS = 100
 
 
 @pytest.fixture(scope="module")
@@ -137,6 +138,39 @@ def test_a_recorded_live_test_is_reported_exported_and_reprocessed_to_the_same_v
     stamps = sorted(live)
     gaps = [s for s in sorted(offline) if s not in live and s > stamps[0]]
     compare(live, offline, stamps, exact_until=gaps[0] if gaps else stamps[-1])
+
+
+@pytest.fixture(scope="module")
+def overload_bag(tmp_path_factory):
+    """10 s at 10 Hz: more than the graph tracks at 1024x768 on two cores (test_live.py)."""
+    path = tmp_path_factory.mktemp("record") / "plate_1024x768_10hz"
+    write_plate_bag(path, rigid_motions(OVERLOAD_PAIRS // 2), width=1024, height=768,
+                    rate_hz=10.0, order=ping_pong(OVERLOAD_PAIRS // 2, OVERLOAD_PAIRS))
+    return path
+
+
+def test_a_graph_that_drops_pairs_still_records_every_image(overload_bag, tmp_path, ros_env):
+    # the graph takes both cores and drops whole pairs; the recorder must still take every
+    # image from the middleware at once (docs/record.md: a recorder process at lower priority
+    # lost up to a fifth of them)
+    test_dir = tmp_path / "test"
+    with recorded_run(overload_bag, tmp_path, _env(ros_env)) as run:
+        run.play()
+        spin_until(run, lambda: run.player.poll() is not None, OVERLOAD_PAIRS / 10 + 120)
+        run.wait_played(timeout=10.0, settle_s=4.0)
+        assert run.stop_graph() == 0, run.log()[-3000:]
+        live = run.watcher.got.points
+        log = run.log()
+    summary = json.loads((test_dir / layout.SUMMARY).read_text())
+    inputs = bag_topics(test_dir / layout.INPUT)
+    ns = run.namespace
+    assert [inputs[f"{ns}/{camera}/image_raw"][1] for camera in ("left", "right")] == \
+        [OVERLOAD_PAIRS] * 2, (summary["recording"], log[-3000:])
+    assert summary["recording"]["not_recorded"] == {}
+    stereo = summary["nodes"][f"{ns}/stereo_node"]
+    assert stereo["dropped_frames"] > 0  # it was overloaded
+    recorded = outputs_by_stamp(test_dir / layout.RESULTS, [run.points])[run.points]
+    assert sorted(recorded) == sorted(live) and len(recorded) == stereo["frames"]
 
 
 @pytest.mark.slow

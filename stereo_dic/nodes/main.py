@@ -33,9 +33,7 @@ def spin(kind: str, args: list[str] | None = None) -> None:
         from stereo_dic.nodes.graph import NODE_CLASSES
         from stereo_dic.ros.dds import use_large_image_transport
         use_large_image_transport()  # before rclpy starts DDS
-        if kind == "recorder":
-            lower_priority()
-        elif kind == "gauges_fast":
+        if kind == "gauges_fast":
             from stereo_dic.nodes.gauges_fast_node import own_process_settings
             own_process_settings()
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
@@ -97,16 +95,6 @@ def gauges_fast_node() -> None:
 
 def recorder_node() -> None:
     spin("recorder")
-
-
-def lower_priority(nice: int = 10) -> None:
-    """The recorder's own process gives way to the measuring nodes (docs/record.md); the
-    threads it starts inherit it."""
-    import os
-    try:
-        os.nice(nice)
-    except (AttributeError, OSError):
-        pass
 
 
 if __name__ == "__main__":
