@@ -128,7 +128,7 @@ class LiveRun:
     def __init__(self, bag: Path, logs: Path, env: dict[str, str], *, rate: float,
                  processes: bool = True, tiles: int = 1, params: Path | None = None,
                  namespace: str | None = None, play_args: Sequence[str] = (),
-                 graph_first: bool = True) -> None:
+                 graph_first: bool = True, watch_images: bool = True) -> None:
         self.bag, self.env, self.rate = bag, env, rate
         self.namespace = namespace or f"/live_{os.getpid()}"
         self.run_cmd = stereo_dic("run", "--namespace", self.namespace, "--tiles", str(tiles),
@@ -138,6 +138,7 @@ class LiveRun:
                                    self.namespace, "--start-delay", "0", *play_args)
         self.log_path = logs
         self.graph_first = graph_first
+        self.watch_images = watch_images  # the watcher is a viewer of the left camera too
         self.graph: subprocess.Popen | None = None
         self.player: subprocess.Popen | None = None
         self.watcher: Watcher | None = None
@@ -145,7 +146,8 @@ class LiveRun:
     def __enter__(self) -> LiveRun:
         warm_kernel_cache()
         self._log = open(self.log_path, "w")  # noqa: SIM115 - closed in __exit__
-        self.watcher = Watcher(int(self.env["ROS_DOMAIN_ID"]), self.namespace)
+        self.watcher = Watcher(int(self.env["ROS_DOMAIN_ID"]), self.namespace,
+                               images=self.watch_images)
         if self.graph_first:
             self.start_graph()
         return self

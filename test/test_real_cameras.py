@@ -205,7 +205,8 @@ def test_a_corrupt_compressed_image_is_refused_and_counted(raw_bag, tmp_path):
 # ------------------------------------------------------------------ live
 
 LIVE_PAIRS = 40
-#: the cameras start streaming once the graph subscribed (its start-up is not under test here)
+#: the cameras start streaming once the watcher sees the graph's nodes and each camera's
+#: tracker and the stereo node subscribed to its images (the start-up is not under test here)
 WAIT_FOR_THE_GRAPH = ("--wait-subscribers", "2", "--wait-timeout", "120")
 LIVE_ODD = 32  # the pair whose right image is 30 ms late (after the graph caught up)
 
@@ -225,13 +226,16 @@ def live_free_running(tmp_path_factory):
 def _live_run(bag, tmp_path, ros_env, *run_args: str):
     """`run` (with ``run_args``) and `play` of ``bag`` in this test's ROS domain; checks that
     the stream was tracked and the odd pair flagged; returns what the watcher saw."""
-    from live_harness import LiveRun, bag_stamps
+    from live_harness import LiveRun, bag_stamps, play_when_up
     env = {**ros_env, "ROS_DOMAIN_ID": os.environ.get("ROS_DOMAIN_ID", ros_env["ROS_DOMAIN_ID"])}
+    # no image subscriber but the graph's, so that the player's wait counts the trackers
     with LiveRun(bag, tmp_path / "live.log", env, rate=0.5, play_args=WAIT_FOR_THE_GRAPH,
-                 graph_first=False) as run:
+                 graph_first=False, watch_images=False) as run:
         run.run_cmd += list(run_args)
         run.start_graph()
-        run.play()
+        # the watcher sees the nodes before the stream starts: a node it discovers late
+        # (up to a second while the graph's processes start) is not what is under test
+        play_when_up(run)
         run.wait_played(LIVE_PAIRS / 5 + 90, settle_s=6.0)
         got, log = run.watcher.got, run.log()
     assert got.reference_ns is not None, log[-3000:]
