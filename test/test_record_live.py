@@ -156,8 +156,7 @@ def test_a_graph_that_drops_pairs_still_records_every_image(overload_bag, tmp_pa
     test_dir = tmp_path / "test"
     with recorded_run(overload_bag, tmp_path, _env(ros_env)) as run:
         run.play()
-        spin_until(run, lambda: run.player.poll() is not None, OVERLOAD_PAIRS / 10 + 120)
-        run.wait_played(timeout=10.0, settle_s=4.0)
+        run.wait_played(timeout=OVERLOAD_PAIRS / 10 + 120, settle_s=4.0)
         assert run.stop_graph() == 0, run.log()[-3000:]
         live = run.watcher.got.points
         log = run.log()
