@@ -12,7 +12,9 @@ process) records when each left image arrives and when its dic/gauges/fast, both
 gauge tracks and dic/points arrive: latency = gauge value received - image received. Figures
 over the pairs whose left image arrived in the ``--seconds`` after ``--warmup`` s past the
 reference pair, with the CPU (cores) each process used over that window and the load average
-before and after.
+before and after. Rates are wall-clock, per second of that window: the images the subscriber
+received ("camera Hz: played / received", less than played when the player falls behind),
+the fast values and the full-field clouds of those images.
 
 Then, in this process alone, the core of the fast path (``core.gauges.fast.FastGauges``, the
 same 8 gauges, the kernels serial as in the tracker nodes' gauge threads and on the kernel
@@ -139,7 +141,10 @@ def run_case(size: tuple[int, int], points: int, rate_hz: float, seconds: float,
     both = [s for s in done if s in tracks_at["left"] and s in tracks_at["right"]]
     to_tracks = [max(tracks_at["left"][s], tracks_at["right"][s]) - got.image_at[s]
                  for s in both]
-    span_s = (steady[-1] - steady[0]) / 1e9 * BAG_RATE_HZ / rate_hz if len(steady) > 1 else 0.0
+    # wall-clock rates over the window: a player that falls behind the bag's rate (a loaded
+    # machine; 2448 x 2048 at 50 Hz is 500 MB/s of images) delivers fewer images than "camera
+    # Hz" says, and a per-stamp rate would hide it
+    window_s = t_end - t0
     full = [s for s in steady if s in got.points]
     fast_diag = next((v for k, v in got.diagnostics.items() if k.endswith("/gauges_fast_node")),
                      {})
@@ -149,8 +154,10 @@ def run_case(size: tuple[int, int], points: int, rate_hz: float, seconds: float,
         "image": f"{width}x{height}", "points_per_camera": n_points, "gauges": 8,
         "camera_rate_hz": rate_hz, "seconds": seconds, "steady_pairs": len(steady),
         "fast_pairs": len(done),
-        "fast_rate_hz": len(done) / span_s if span_s else float("nan"),
-        "full_field_rate_hz": len(full) / span_s if span_s else float("nan"),
+        "camera_received_hz": len(steady) / window_s,
+        "fast_rate_hz": len(done) / window_s,
+        "fast_per_image": len(done) / len(steady) if steady else float("nan"),
+        "full_field_rate_hz": len(full) / window_s,
         "input": source,
         "latency_ms": _percentiles_ms(latency),
         "image_to_tracks_ms": _percentiles_ms(to_tracks),
@@ -329,7 +336,8 @@ def core_table(results: list[dict]) -> str:
 
 
 def table(results: list[dict]) -> str:
-    rows = ["| image | input | points/camera (full) | camera Hz | fast path Hz | full field Hz | "
+    rows = ["| image | input | points/camera (full) | camera Hz: played / received | fast path "
+            "Hz | full field Hz | "
             "latency median / p95 / max (ms) | image -> both tracks median / p95 (ms) | valid | "
             "load before / after |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
@@ -338,7 +346,8 @@ def table(results: list[dict]) -> str:
                         "| | | | | | | |")
             continue
         rows.append(f"| {r['image']} | {r['input']} | {r['points_per_camera']} | "
-                    f"{r['camera_rate_hz']:g} | {r['fast_rate_hz']:.1f} | "
+                    f"{r['camera_rate_hz']:g} / {r['camera_received_hz']:.1f} | "
+                    f"{r['fast_rate_hz']:.1f} | "
                     f"{r['full_field_rate_hz']:.1f} | {_ms3(r['latency_ms'])} | "
                     f"{_ms3(r['image_to_tracks_ms'], ('median', 'p95'))} | "
                     f"{r['fast_valid_fraction']:.2f} | {r['load_average_before'][0]:.1f} / "

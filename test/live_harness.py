@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from stereo_dic.nodes import clouds
-from stereo_dic.ros.bag import BagWriter, read_raw
+from stereo_dic.ros.bag import BagWriter, header_stamp_ns, read_raw
 
 POINTS = "/stereo/dic/points"
 DISPLACEMENT_TOL_M = 2e-6
@@ -76,8 +76,8 @@ class Watcher:
             self.got.points[stamp] = msg
             self.got.points_at[stamp] = self.got.last_result_at = time.monotonic()
 
-        def on_image(msg) -> None:
-            self.got.image_at.setdefault(stamp_to_ns(msg.header.stamp), time.monotonic())
+        def on_image(data: bytes) -> None:
+            self.got.image_at.setdefault(header_stamp_ns(data), time.monotonic())
 
         def on_seeds(msg) -> None:
             self.got.reference_ns = stamp_to_ns(msg.header.stamp)
@@ -101,9 +101,11 @@ class Watcher:
                                       qos.latched_qos())
         self.node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics,
                                       qos.results_qos())
-        if images:  # a viewer of the camera, as on a rig; the start of the latency
+        if images:  # a viewer of the camera, as on a rig; the start of the latency. Raw:
+            # the stamp is read from the message's bytes, the pixels never become a Python
+            # object (1.25 MB at 50 Hz would cost this watcher a tenth of a core)
             self.node.create_subscription(Image, f"{ns}/left/image_raw", on_image,
-                                          qos.image_qos())
+                                          qos.image_qos(), raw=True)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
 

@@ -139,3 +139,51 @@ def test_the_first_job_makes_the_guard_condition(node):
     node.worker.submit("job", lambda: 7, got.append)
     spin_until(node, lambda: got == [7])
     assert len(list(node.guards)) == 1
+
+
+def _realtime_allowed() -> bool:
+    """Whether this process may use the real-time scheduler (root, CAP_SYS_NICE, rtprio)."""
+    import os
+
+    from stereo_dic.core.tracking import parallel
+    ok: list[bool] = []
+    probe = threading.Thread(target=lambda: ok.append(parallel.set_thread_realtime(1)))
+    probe.start()
+    probe.join()
+    return ok[0] and os.sched_getscheduler(0) == os.SCHED_OTHER  # the probe's only
+
+
+def _scheduler_of_a_job(node, realtime_priority, *, started_realtime: bool) -> int:
+    """The scheduling policy a job of a worker runs under, its thread started (by the first
+    submit) from a real-time thread or a normal one."""
+    import os
+
+    from stereo_dic.core.tracking import parallel
+    from stereo_dic.nodes.worker import Worker
+    worker = Worker(node, realtime_priority=realtime_priority)
+    seen: list[int] = []
+
+    def start() -> None:
+        if started_realtime:
+            assert parallel.set_thread_realtime(5)
+        worker.submit("job", lambda: seen.append(os.sched_getscheduler(0)))
+    starter = threading.Thread(target=start)
+    starter.start()
+    starter.join()
+    spin_until(node, lambda: seen)
+    worker.close()
+    return seen[0]
+
+
+@pytest.mark.skipif(not hasattr(threading, "get_native_id"), reason="needs Linux threads")
+def test_a_workers_scheduling_is_its_own_not_its_starters(node):
+    """The fast gauges' thread is real-time; the full field's worker, started by an
+    executor that is real-time beside those gauges, runs under the normal scheduler; a worker
+    without a say inherits (docs/gauges.md#the-fast-path)."""
+    import os
+    if not _realtime_allowed():
+        pytest.skip("this user may not use the real-time scheduler")
+    assert _scheduler_of_a_job(node, 10, started_realtime=False) == os.SCHED_FIFO
+    assert _scheduler_of_a_job(node, 0, started_realtime=True) == os.SCHED_OTHER
+    assert _scheduler_of_a_job(node, None, started_realtime=True) == os.SCHED_FIFO
+    assert _scheduler_of_a_job(node, None, started_realtime=False) == os.SCHED_OTHER

@@ -21,10 +21,9 @@ from stereo_dic.nodes.inputs import inspect_bag
 from stereo_dic.record import folder as layout
 from stereo_dic.record.ledger import PairLedger, describe_drops
 from stereo_dic.record.live import LiveRecord, prepare_folder
-from stereo_dic.record.results import header_stamp_ns
 from stereo_dic.record.summary import heartbeat, writer_alive
 from stereo_dic.report.run_status import read_run_status
-from stereo_dic.ros.bag import bag_topics, read_messages
+from stereo_dic.ros.bag import bag_topics, header_stamp_ns, read_messages
 from stereo_dic.ros.image import array_to_image, ns_to_stamp, stamp_to_ns
 
 NS = "/stereo"

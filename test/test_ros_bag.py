@@ -17,11 +17,14 @@ from stereo_dic.ros import topics
 from stereo_dic.ros.bag import (
     BagWriter,
     bag_topics,
+    header_stamp_ns,
     iter_stereo_pairs,
     message_to_raw,
     raw_to_message,
     read_messages,
     require_topics,
+    shift_header_stamp,
+    starts_with_header,
 )
 from stereo_dic.ros.image import array_to_image, image_to_array, stamp_to_ns
 
@@ -200,3 +203,26 @@ def test_error_inside_writer_keeps_what_was_written(tmp_path, storage):
             raise RuntimeError("camera unplugged")
     assert (path / "metadata.yaml").exists()
     assert [s for _, s, _ in read_messages(path)] == [1]
+
+
+def test_a_header_stamp_is_shifted_in_the_cdr_bytes_as_in_the_message():
+    """What ``play --loop`` does to every message of a pass after the first: the bytes equal
+    deserialise, shift, serialise (the nanoseconds carried into the seconds both ways)."""
+    from stereo_dic.ros.image import ns_to_stamp
+    img = array_to_image(np.arange(24, dtype=np.uint8).reshape(4, 6), "mono8",
+                         stamp_ns=1_700_000_000_900_000_000, frame_id="left_camera")
+    info = CameraInfo()
+    info.header.stamp = ns_to_stamp(1_700_000_000_050_000_000)
+    info.k = [float(k) for k in range(9)]
+    for msg in (img, info):
+        raw = message_to_raw(msg)
+        for shift in (250_000_000, -120_000_000, 3_000_000_001):
+            moved = raw_to_message(raw, f"sensor_msgs/msg/{type(msg).__name__}")
+            moved.header.stamp = ns_to_stamp(stamp_to_ns(msg.header.stamp) + shift)
+            assert shift_header_stamp(raw, shift) == message_to_raw(moved)
+            assert header_stamp_ns(shift_header_stamp(raw, shift)) == (
+                stamp_to_ns(msg.header.stamp) + shift)
+    assert starts_with_header("sensor_msgs/msg/Image")
+    assert starts_with_header("sensor_msgs/msg/CameraInfo")
+    assert not starts_with_header("std_msgs/msg/String")
+    assert not starts_with_header("diagnostic_msgs/msg/KeyValue")

@@ -142,7 +142,7 @@ def _wait_for_subscribers(node, pubs: dict, n: int, timeout: float) -> None:
 
 
 def _play_once(bag, pubs: dict, rate: float, shift_ns: int) -> int:
-    from stereo_dic.ros.bag import raw_to_message, read_raw
+    from stereo_dic.ros.bag import read_raw, shift_header_stamp, starts_with_header
 
     t_wall0 = time.monotonic()
     t_bag0 = None
@@ -153,12 +153,9 @@ def _play_once(bag, pubs: dict, rate: float, shift_ns: int) -> int:
         delay = (stamp - t_bag0) / 1e9 / rate - (time.monotonic() - t_wall0)
         if delay > 0:
             time.sleep(delay)
-        msg = raw_to_message(raw, msgtype) if shift_ns else None
-        if msg is not None and hasattr(msg, "header"):
-            _shift(msg.header, shift_ns)
-            pubs[topic].publish(msg)
-        else:
-            pubs[topic].publish(bytes(raw))
+        # a later pass: the stamp moved in the bytes (a message without a header as stored)
+        shifted = shift_ns and starts_with_header(msgtype)
+        pubs[topic].publish(shift_header_stamp(raw, shift_ns) if shifted else bytes(raw))
         count += 1
     return count
 
@@ -170,8 +167,3 @@ def _span_ns(bag) -> tuple[int, int]:
     stamps = sorted({s for _, _, s, _ in read_raw(bag)})
     step = max((stamps[-1] - stamps[0]) // max(len(stamps) - 1, 1), 1_000_000)
     return stamps[-1] - stamps[0] + step, step
-
-
-def _shift(header, shift_ns: int) -> None:
-    from stereo_dic.ros.image import ns_to_stamp, stamp_to_ns
-    header.stamp = ns_to_stamp(stamp_to_ns(header.stamp) + shift_ns)

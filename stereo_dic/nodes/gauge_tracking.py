@@ -9,8 +9,10 @@ already in this process, a frame still waiting is replaced by the next (counted 
 ``dropped_gauge_busy``), and the full-field frame on the node's worker delays it little: its
 kernels run on its own thread (``parallel.serial``), not queued in the kernel pool behind the
 full field's pieces, and the kernel pool's threads (the full field's, outside the GIL) run at
-niceness ``FULL_FIELD_NICE``, the executor and the gauge thread at ``GAUGE_NICE`` where the
-system allows it (the numba kernels release the GIL; benchmarks/gauges.py measures each choice).
+niceness ``FULL_FIELD_NICE``, the executor and the gauge thread real-time
+(``GAUGE_REALTIME_PRIORITY``, else niceness ``GAUGE_NICE``) where the system allows it and
+the node has its process to itself, the full field's worker under the normal scheduler (the
+numba kernels release the GIL; benchmarks/gauges.py measures each choice).
 The tracker node calls it from three places: ``reference_image``, ``image`` and ``close``.
 """
 from __future__ import annotations
@@ -33,9 +35,19 @@ NODE_FIELDS = ("x", "y", "group")
 #: gauges: the gauge thread answers first, the full field drops pairs by itself when the
 #: cores are short
 FULL_FIELD_NICE = 10
-#: and of the node's executor and gauge thread where the system allows it (as the fast node
-#: process: nodes/gauges_fast_node.py)
+#: the node's executor (it receives the images) and gauge thread run under the real-time
+#: FIFO scheduler at this priority where the system allows it, else at niceness GAUGE_NICE
+#: (as the fast node's process: nodes/gauges_fast_node.py; docs/gauges.md#the-fast-path)
+GAUGE_REALTIME_PRIORITY = 10
 GAUGE_NICE = -5
+_OWN_PROCESS = False  # real-time only then: a composed process's executor runs every node
+
+
+def in_own_process() -> None:
+    """The tracker node is its process's only node (``ros2 run``, ``--processes``): its
+    executor and gauge thread may take the real-time scheduler."""
+    global _OWN_PROCESS
+    _OWN_PROCESS = True
 
 
 def nodes_topic(camera: str) -> str:
@@ -80,6 +92,17 @@ def read_track(msg: PointCloud2) -> NodeTrack:
     return NodeTrack(a["id"], np.c_[a["x"], a["y"]], a["u"], a["v"], a["valid"])
 
 
+def gauge_priority() -> str:
+    """The calling thread (and the threads it starts) real-time where the system allows it,
+    else at GAUGE_NICE: a test controller waits for these values, while the full field drops
+    pairs by itself when the cores are short. Says which it got."""
+    parallel.set_thread_priority(GAUGE_NICE)
+    if parallel.set_thread_realtime(GAUGE_REALTIME_PRIORITY):
+        return f"real-time priority {GAUGE_REALTIME_PRIORITY} (FIFO)"
+    return (f"niceness {GAUGE_NICE} where allowed (real-time scheduling is not: give the user "
+            "an rtprio limit for less latency, docs/gauges.md#real-time-scheduling)")
+
+
 class GaugeTracking:
     """The gauge nodes of one camera, tracked in each image on a thread of their own."""
 
@@ -89,7 +112,8 @@ class GaugeTracking:
         # the kernels of scattered seeded points (a left tracker warms only its grid's): a
         # compile at the first set-up would hold the GIL for seconds while images arrive
         node.warm_up(node.settings(), scattered=True)
-        self.worker = Worker(node)
+        self.worker = Worker(node, realtime_priority=GAUGE_REALTIME_PRIORITY
+                             if _OWN_PROCESS else None)
         self._reference: Image | None = None
         self._nodes: PointCloud2 | None = None
         self._set_up_ns: int | None = None  # the reference stamp the core is set up for
@@ -99,8 +123,11 @@ class GaugeTracking:
         if node.bus is None:  # live: the full field's kernels below the gauges' path (not
             # its worker: a thread that holds the GIL must not wait for a core)
             parallel.set_pool_priority(FULL_FIELD_NICE)
-            # the executor (it receives the images) and, inheriting it, the gauge thread
-            parallel.set_thread_priority(GAUGE_NICE)
+            if _OWN_PROCESS:  # the executor (it receives the images) and the gauge thread
+                node.worker.realtime_priority = 0  # the full field: started by the executor
+                node.get_logger().info(f"gauge tracking at {gauge_priority()}")
+            else:  # composed: every node's executor (and the gauge thread, inheriting it)
+                parallel.set_thread_priority(GAUGE_NICE)
 
     # ------------------------------------------------------------ executor thread
     def reference_image(self, msg: Image) -> None:

@@ -46,22 +46,21 @@ from stereo_dic.ros.sync import AUTO_SLOP, SYNC_SLOP_TEXT, PairSynchronizer
 
 FAST = "dic/gauges/fast"
 INPUTS = ("trackers", "images")
+_PROCESS_PRIORITY = ""  # what own_process_settings got, for the log
 
 
 def own_process_settings() -> None:
     """The fast path in its own process: the tracking kernels on its own thread (its solves
     are a few hundred points, where the kernel pool's hand-off costs more than it gains:
-    docs/gauges.md), and, where the system allows it, a scheduling priority above the full
-    field's (nice -5): a test controller waits for this value, the full field drops pairs by
-    itself when the cores are short. Not in a composed graph, whose process runs every node."""
-    import os
-
+    docs/gauges.md), and every thread of it real-time where the system allows it, else at
+    nice -5 (``gauge_tracking.gauge_priority``; set before the node, so that the middleware's
+    threads inherit it too): a test controller waits for this value, the full field drops
+    pairs by itself when the cores are short. Not in a composed graph, whose process runs
+    every node."""
     import numba
     numba.config.NUMBA_NUM_THREADS = 1
-    try:
-        os.nice(-5)
-    except OSError:
-        pass  # an unprivileged user keeps the default priority
+    global _PROCESS_PRIORITY
+    _PROCESS_PRIORITY = gauge_tracking.gauge_priority()
 
 
 def parameter_specs() -> list[ParamSpec]:
@@ -77,6 +76,8 @@ class GaugesFastNode(DicNode):
 
     def __init__(self, *, name: str = "gauges_fast_node", **node_kwargs) -> None:
         super().__init__(name, parameter_specs(), **node_kwargs)
+        if _PROCESS_PRIORITY:
+            self.get_logger().info(f"fast path at {_PROCESS_PRIORITY}")
         self.fast = FastGauges()
         self.from_images = self.params["input"] == "images"
         if self.from_images:  # before subscribing (docs/live.md)

@@ -33,6 +33,9 @@ def spin(kind: str, args: list[str] | None = None) -> None:
         from stereo_dic.nodes.graph import NODE_CLASSES
         from stereo_dic.ros.dds import use_large_image_transport
         use_large_image_transport()  # before rclpy starts DDS
+        if kind == "tracker":
+            from stereo_dic.nodes.gauge_tracking import in_own_process
+            in_own_process()
         if kind == "gauges_fast":
             from stereo_dic.nodes.gauges_fast_node import own_process_settings
             own_process_settings()

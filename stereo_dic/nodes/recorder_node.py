@@ -36,8 +36,8 @@ from stereo_dic.nodes.common import (
 from stereo_dic.nodes.parameters import ParamSpec
 from stereo_dic.record import folder as layout
 from stereo_dic.record.live import LiveRecord, prepare_folder
-from stereo_dic.record.results import header_stamp_ns
 from stereo_dic.ros import topics
+from stereo_dic.ros.bag import header_stamp_ns
 from stereo_dic.ros.image import IMAGE_TRANSPORTS
 from stereo_dic.ros.sync import AUTO_SLOP, SYNC_SLOP_TEXT
 

@@ -12,6 +12,11 @@ run at once in the caller's thread: the same code, in a deterministic order. On 
 offline bus ``work`` runs on the thread as live, and the bus calls ``settle`` when it waits for
 the results (there is no executor to wake).
 
+The thread inherits the scheduling of the thread that starts it (the first ``submit``), unless
+``realtime_priority`` says otherwise: 0 the normal scheduler (a tracker node's full field,
+whose executor is real-time beside the fast gauges), > 0 real-time at that priority
+(``core.tracking.parallel.set_thread_realtime``: the fast gauges' own thread).
+
 Jobs of one ``lane`` replace each other while they wait (latest wins; the replaced job's
 ``dropped`` callback is told, so the node can count it): a tracker that falls behind tracks the
 newest frame, not a queue of stale ones. Jobs without a lane always run, in submission order.
@@ -29,6 +34,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from stereo_dic.core.tracking import parallel
+
 
 @dataclass
 class Job:
@@ -43,8 +50,9 @@ class Job:
 class Worker:
     """One background thread per node; inline on the offline bus."""
 
-    def __init__(self, node) -> None:
+    def __init__(self, node, *, realtime_priority: int | None = None) -> None:
         self._node = node
+        self.realtime_priority = realtime_priority  # applied when the thread starts
         self._jobs: deque[Job] = deque()
         self._finished: deque[tuple[Job, Any]] = deque()
         self._cv = threading.Condition()
@@ -114,6 +122,10 @@ class Worker:
             self._thread.start()
 
     def _loop(self) -> None:
+        if self.realtime_priority == 0:
+            parallel.leave_realtime()
+        elif self.realtime_priority is not None:
+            parallel.set_thread_realtime(self.realtime_priority)
         while True:
             with self._cv:
                 while not self._jobs and not self._stop:

@@ -31,7 +31,7 @@ from typing import Any
 from stereo_dic.errors import InputError
 from stereo_dic.record import folder as layout
 from stereo_dic.record.ledger import PairLedger, describe_drops
-from stereo_dic.record.results import RESULTS_BAG_OPTIONS, ResultsRecorder, header_stamp_ns
+from stereo_dic.record.results import RESULTS_BAG_OPTIONS, ResultsRecorder
 from stereo_dic.record.summary import (
     RUNNING,
     heartbeat,
@@ -40,6 +40,7 @@ from stereo_dic.record.summary import (
     writer_alive,
 )
 from stereo_dic.ros import topics
+from stereo_dic.ros.bag import header_stamp_ns
 
 COMMIT_S = 0.5  # at most this much of a killed recording is lost
 #: niceness of the writer thread: the disk waits (the queue absorbs it), the measurement

@@ -43,7 +43,6 @@ from __future__ import annotations
 import math
 import os
 import shutil
-import struct
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -353,11 +352,3 @@ def _float(text: str | None) -> float:
 def _count(text: str | None) -> int:
     value = _float(text)
     return int(value) if math.isfinite(value) else 0
-
-
-def header_stamp_ns(raw: bytes) -> int:
-    """The header stamp of a CDR-serialised message whose first field is a std_msgs/Header
-    (int32 sec, uint32 nanosec after the 4-byte encapsulation), without deserialising it."""
-    order = "<" if raw[1] & 1 else ">"
-    sec, nanosec = struct.unpack_from(f"{order}iI", raw, 4)
-    return sec * 1_000_000_000 + nanosec

@@ -15,6 +15,7 @@ may be killed.
 from __future__ import annotations
 
 import importlib
+import struct
 from collections.abc import Iterable, Iterator
 from contextlib import suppress
 from functools import cache
@@ -68,6 +69,32 @@ def message_class(msgtype: str) -> type:
 def message_to_raw(msg: Any) -> bytes:
     """rclpy message -> CDR bytes (what a bag stores and rclpy publishes raw)."""
     return serialize_message(msg)
+
+
+def starts_with_header(msgtype: str) -> bool:
+    """Whether messages of 'pkg/msg/Name' start with a std_msgs/Header (so that
+    ``header_stamp_ns`` and ``shift_header_stamp`` apply to their CDR bytes)."""
+    fields = message_class(msgtype).get_fields_and_field_types()
+    return next(iter(fields.items()), None) == ("header", "std_msgs/Header")
+
+
+def header_stamp_ns(raw: bytes | memoryview) -> int:
+    """The header stamp of a CDR-serialised message whose first field is a std_msgs/Header
+    (int32 sec, uint32 nanosec after the 4-byte encapsulation), without deserialising it."""
+    order = "<" if raw[1] & 1 else ">"
+    sec, nanosec = struct.unpack_from(f"{order}iI", raw, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
+def shift_header_stamp(raw: bytes | memoryview, shift_ns: int) -> bytes:
+    """The CDR bytes of such a message with its header stamp moved by ``shift_ns``, the rest
+    byte for byte: what deserialising, shifting and serialising again gives, for a copy of the
+    bytes (a looped 1.25 MB image costs the player about 0.1 ms instead of a few ms)."""
+    out = bytearray(raw)
+    order = "<" if out[1] & 1 else ">"
+    sec, nanosec = divmod(header_stamp_ns(out) + shift_ns, 1_000_000_000)
+    struct.pack_into(f"{order}iI", out, 4, sec, nanosec)
+    return bytes(out)
 
 
 def raw_to_message(raw: bytes | memoryview, msgtype: str) -> Any:

@@ -42,13 +42,41 @@ def set_pool_priority(nice: int) -> None:
 
 
 def set_thread_priority(nice: int) -> None:
-    """The calling thread at niceness ``nice`` where the system allows it (below 0 needs
-    the privilege; threads it starts later inherit it)."""
+    """The calling thread at niceness ``nice`` under the normal scheduler, where the system
+    allows it (below 0 needs the privilege; threads it starts later inherit it)."""
     import os
+    leave_realtime()
     try:
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
     except (AttributeError, OSError):
         pass  # not Linux, or not allowed: the default priority
+
+
+def set_thread_realtime(priority: int) -> bool:
+    """The calling thread under the real-time FIFO scheduler at ``priority`` (1-99) where the
+    system allows it (root, CAP_SYS_NICE or an ``rtprio`` limit:
+    docs/gauges.md#real-time-scheduling); True if it is. Such a thread runs as soon as it is
+    ready, before every normal thread: only for short, bounded work that must answer at once
+    (the fast gauges). Threads it starts inherit it unless they call ``leave_realtime`` or
+    ``set_thread_priority``."""
+    import os
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError):
+        return False  # not Linux, or not allowed: the normal scheduler
+    return True
+
+
+def leave_realtime() -> None:
+    """The calling thread back under the normal scheduler if it inherited a real-time one
+    (its niceness unchanged): the long work of a process whose answering threads are
+    real-time (the full field beside the fast gauges)."""
+    import os
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
 
 
 def _serial() -> bool:
