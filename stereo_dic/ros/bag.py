@@ -71,9 +71,11 @@ def message_to_raw(msg: Any) -> bytes:
     return serialize_message(msg)
 
 
+@cache
 def starts_with_header(msgtype: str) -> bool:
     """Whether messages of 'pkg/msg/Name' start with a std_msgs/Header (so that
-    ``header_stamp_ns`` and ``shift_header_stamp`` apply to their CDR bytes)."""
+    ``header_stamp_ns`` and ``shift_header_stamp`` apply to their CDR bytes); cached: the
+    player asks it for every message of a looped pass."""
     fields = message_class(msgtype).get_fields_and_field_types()
     return next(iter(fields.items()), None) == ("header", "std_msgs/Header")
 
