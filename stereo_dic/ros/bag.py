@@ -106,6 +106,10 @@ def raw_to_message(raw: bytes | memoryview, msgtype: str) -> Any:
     except BagError:
         raise
     except Exception as err:  # rclpy raises a bare RuntimeError-like on bad CDR
+        if isinstance(err.__cause__ or err.__context__, KeyboardInterrupt):
+            # Ctrl-C while rclpy's extension built the message: pybind11 turns it into a
+            # TypeError ("Unable to convert function return value"); a stop, not a bad message
+            raise KeyboardInterrupt from None
         raise BagError(f"cannot deserialise a {msgtype} message: {err}") from None
 
 
