@@ -15,6 +15,7 @@ import json
 import os
 import signal
 import time
+from pathlib import Path
 
 import pytest
 from live_harness import LiveRun, compare
@@ -40,10 +41,11 @@ def bag(tmp_path_factory):
     return path
 
 
-def recorded_run(bag, tmp_path, env, *, processes: bool = True) -> LiveRun:
+def recorded_run(bag, tmp_path, env, *, processes: bool = True,
+                 params: Path | None = None) -> LiveRun:
     """`stereo-dic run [--processes] --out TEST_DIR` + `stereo-dic play --wait-subscribers 3`
     (each camera's tracker, the stereo node and the recorder), watched from outside."""
-    run = LiveRun(bag, tmp_path / "live.log", env, rate=1.0, processes=processes,
+    run = LiveRun(bag, tmp_path / "live.log", env, rate=1.0, processes=processes, params=params,
                   play_args=("--wait-subscribers", "3", "--wait-timeout", "120"))
     run.run_cmd += ["--out", str(tmp_path / "test"), "--record-topics", "load"]
     run.points = f"{run.namespace}/dic/points"
@@ -154,7 +156,11 @@ def test_a_graph_that_drops_pairs_still_records_every_image(overload_bag, tmp_pa
     # image from the middleware at once (docs/record.md: a recorder process at lower priority
     # lost up to a fifth of them)
     test_dir = tmp_path / "test"
-    with recorded_run(overload_bag, tmp_path, _env(ros_env)) as run:
+    # twice the default grid's points (step 7 instead of 10): at the default grid a fast
+    # moment of this machine tracked all 10 pairs/s and nothing was overloaded
+    params = tmp_path / "dense.yaml"
+    params.write_text("/**:\n  ros__parameters:\n    tracker.step: 7\n")
+    with recorded_run(overload_bag, tmp_path, _env(ros_env), params=params) as run:
         run.play()
         run.wait_played(timeout=OVERLOAD_PAIRS / 10 + 120, settle_s=4.0)
         assert run.stop_graph() == 0, run.log()[-3000:]
